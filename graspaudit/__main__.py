@@ -1,0 +1,3 @@
+from graspaudit.cli import main
+
+main()

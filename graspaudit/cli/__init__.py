@@ -1,0 +1,46 @@
+"""The ``graspaudit`` command line: thin typer commands over the library."""
+
+from __future__ import annotations
+
+import typer
+
+from graspaudit import __version__
+from graspaudit.cli import model_commands, plugin_commands
+from graspaudit.cli._common import command_errors
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"graspaudit {__version__}")
+        raise typer.Exit()
+
+
+def build_app() -> typer.Typer:
+    """The typer app with the built-in commands and every plugin's ``register_commands``."""
+    from graspaudit import plugins
+
+    app = typer.Typer(name="graspaudit", no_args_is_help=True, add_completion=False,
+                      pretty_exceptions_enable=False, rich_markup_mode=None,
+                      help="Safety audits for AI grasp-detection models. Exit codes: see 'graspaudit exit-codes'.")
+
+    @app.callback()
+    def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                           help="Print the version and exit.")) -> None:
+        """Safety audits for AI grasp-detection models."""
+
+    model_commands.register(app)
+    plugin_commands.register(app)
+    plugins.load_plugins()
+    for impl in plugins.pm.hook.register_commands.get_hookimpls():
+        try:
+            impl.function(cli=app)
+        except Exception as exc:  # noqa: BLE001 - a broken plugin must not break the CLI
+            plugins.failures.append(plugins.PluginFailure(impl.plugin_name, f"register_commands: {exc}"))
+    return app
+
+
+def main() -> None:
+    """Console-script entry point."""
+    with command_errors():
+        app = build_app()
+    app()

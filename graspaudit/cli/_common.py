@@ -1,0 +1,86 @@
+"""What every command shares: one-line errors with exit codes, model options."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+from pathlib import Path
+from typing import Any, Iterator, Optional
+
+import typer
+
+from graspaudit.errors import GraspauditError
+from graspaudit.exitcodes import ExitCode
+from graspaudit.models.registry import LoadOptions
+
+DEBUG_ENV = "GRASPAUDIT_DEBUG"
+
+
+def error_line(text: str) -> None:
+    typer.echo(f"graspaudit: error: {text}", err=True)
+
+
+@contextlib.contextmanager
+def command_errors() -> Iterator[None]:
+    """Turn user errors into one line on stderr and their exit code; bugs into exit 70."""
+    try:
+        yield
+    except GraspauditError as exc:
+        error_line(exc.one_line())
+        raise typer.Exit(int(exc.exit_code)) from None
+    except (typer.Exit, typer.Abort, KeyboardInterrupt):
+        raise
+    except Exception as exc:  # noqa: BLE001 - the last line of defence
+        if os.environ.get(DEBUG_ENV):
+            raise
+        error_line(f"internal error ({type(exc).__name__}: {exc}); please report it with the output of "
+                   f"{DEBUG_ENV}=1 graspaudit ...")
+        raise typer.Exit(int(ExitCode.INTERNAL)) from None
+
+
+ARCH = typer.Option(None, "--arch", help="Architecture of a bare state dict (see 'graspaudit models').")
+SIDECAR = typer.Option(None, "--sidecar", help="JSON file with architecture, arch_kwargs and contract.")
+MODALITY = typer.Option(None, "--modality", help="Override the contract: rgbd, rgb or depth.")
+CHANNEL_ORDER = typer.Option(None, "--channel-order", help="Override the contract's channel order, e.g. DRGB.")
+INPUT_SIZE = typer.Option(None, "--input-size", help="Override the input size: N or HxW.")
+FIT = typer.Option(None, "--fit", help="How camera images meet the input size: center_crop, resize, crop_resize.")
+TRUST = typer.Option(False, "--trust-model-code",
+                     help="UNSAFE: let the model file run its own code (torch.load weights_only=False).")
+
+
+def load_options(arch: Optional[str], sidecar: Optional[Path], modality: Optional[str],
+                 channel_order: Optional[str], input_size: Optional[str], fit: Optional[str],
+                 trust: bool) -> LoadOptions:
+    contract: dict[str, Any] = {}
+    if modality:
+        contract["modality"] = modality
+    if channel_order:
+        contract["channel_order"] = channel_order
+    if input_size:
+        contract["input_size"] = parse_size(input_size)
+    if fit:
+        contract["fit"] = fit
+    if trust:
+        typer.echo("graspaudit: warning: --trust-model-code lets the model file run code on this machine",
+                   err=True)
+    return LoadOptions(architecture=arch, sidecar=sidecar, contract=contract, trust_code=trust)
+
+
+def parse_size(text: str) -> list[int]:
+    from graspaudit.errors import BadInputError
+
+    parts = text.lower().replace(",", "x").split("x")
+    try:
+        values = [int(p) for p in parts]
+    except ValueError:
+        raise BadInputError(f"--input-size {text!r} is not N or HxW (e.g. 224 or 224x224)") from None
+    if len(values) == 1:
+        values = values * 2
+    if len(values) != 2 or min(values) <= 0:
+        raise BadInputError(f"--input-size {text!r} is not N or HxW with positive numbers")
+    return values
+
+
+def stdout_is_terminal() -> bool:
+    return sys.stdout.isatty()

@@ -1,0 +1,168 @@
+"""The input contract a grasp model declares: what it reads and how its input is built."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from enum import Enum
+from typing import Any, Mapping
+
+from graspaudit.errors import BadInputError
+
+
+class Modality(str, Enum):
+    """Which sensor channels a model reads."""
+
+    RGBD = "rgbd"
+    RGB = "rgb"
+    DEPTH = "depth"
+
+    @property
+    def channels(self) -> int:
+        return {"rgbd": 4, "rgb": 3, "depth": 1}[self.value]
+
+
+#: default channel order per modality (skumra/robotic-grasping puts depth first)
+DEFAULT_CHANNEL_ORDER = {Modality.RGBD: "DRGB", Modality.RGB: "RGB", Modality.DEPTH: "D"}
+
+RGB_NORMS = ("image_mean", "dataset", "unit")
+DEPTH_NORMS = ("image_mean_clip", "dataset", "raw")
+FITS = ("center_crop", "resize", "crop_resize")
+QUALITY_ACTIVATIONS = ("none", "sigmoid")
+OUTPUT_LAYOUTS = ("tuple4", "stacked")
+
+
+@dataclass(frozen=True)
+class InputContract:
+    """How raw RGB (uint8) and depth (metres) become the tensor a model reads, and back.
+
+    - ``channel_order``: letters D, R, G, B in tensor order, e.g. ``"DRGB"``.
+    - ``input_size``: (height, width) of the network input.
+    - ``rgb_norm``: ``image_mean`` (rgb/255 minus one scalar mean over the image, as
+      GR-ConvNet does), ``dataset`` (per-channel (rgb/255 - mean)/std) or ``unit`` (rgb/255).
+    - ``depth_norm``: ``image_mean_clip`` (clip(depth - mean, -clip, clip)), ``dataset``
+      ((depth - mean)/std) or ``raw`` (metres).
+    - ``width_scale``: the width map times this is the jaw opening in pixels (150 in
+      GR-ConvNet and GG-CNN).
+    - ``fit``: how a camera image of another size becomes ``input_size``: ``center_crop``
+      (GR-ConvNet's camera path), ``resize``, or ``crop_resize`` (largest centred
+      region of the input's aspect ratio, then resize).
+    - ``quality_activation``: applied to the raw quality output (``none`` or ``sigmoid``).
+    - ``output_layout``: the module returns four N×1×H×W tensors (``tuple4``, in the order
+      quality, cos 2θ, sin 2θ, width) or one N×4×H×W tensor (``stacked``).
+    """
+
+    modality: Modality
+    channel_order: str
+    input_size: tuple[int, int]
+    rgb_norm: str = "image_mean"
+    depth_norm: str = "image_mean_clip"
+    depth_clip: float = 1.0
+    rgb_mean: tuple[float, float, float] | None = None
+    rgb_std: tuple[float, float, float] | None = None
+    depth_mean: float | None = None
+    depth_std: float | None = None
+    width_scale: float = 150.0
+    fit: str = "center_crop"
+    quality_activation: str = "none"
+    output_layout: str = "tuple4"
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        order = self.channel_order.upper()
+        object.__setattr__(self, "channel_order", order)
+        object.__setattr__(self, "modality", Modality(self.modality))
+        object.__setattr__(self, "input_size", tuple(int(v) for v in self.input_size))
+        _check(sorted(order) == sorted(set(order)) and set(order) <= set("DRGB"),
+               f"channel_order {order!r} must use each of the letters D, R, G, B at most once")
+        expected = {Modality.RGBD: set("DRGB"), Modality.RGB: set("RGB"), Modality.DEPTH: {"D"}}
+        _check(set(order) == expected[self.modality],
+               f"channel_order {order!r} does not match modality {self.modality.value!r}")
+        _check(len(self.input_size) == 2 and min(self.input_size) > 0,
+               f"input_size {self.input_size!r} must be two positive integers (height, width)")
+        for name, value, allowed in (("rgb_norm", self.rgb_norm, RGB_NORMS),
+                                     ("depth_norm", self.depth_norm, DEPTH_NORMS),
+                                     ("fit", self.fit, FITS),
+                                     ("quality_activation", self.quality_activation, QUALITY_ACTIVATIONS),
+                                     ("output_layout", self.output_layout, OUTPUT_LAYOUTS)):
+            _check(value in allowed, f"{name} {value!r} is not one of {', '.join(allowed)}")
+        if self.uses_rgb and self.rgb_norm == "dataset":
+            _check(self.rgb_mean is not None and self.rgb_std is not None,
+                   "rgb_norm 'dataset' needs rgb_mean and rgb_std")
+        if self.uses_depth and self.depth_norm == "dataset":
+            _check(self.depth_mean is not None and self.depth_std is not None,
+                   "depth_norm 'dataset' needs depth_mean and depth_std")
+        _check(self.width_scale > 0, "width_scale must be positive")
+
+    @property
+    def channels(self) -> int:
+        return len(self.channel_order)
+
+    @property
+    def uses_rgb(self) -> bool:
+        return "R" in self.channel_order
+
+    @property
+    def uses_depth(self) -> bool:
+        return "D" in self.channel_order
+
+    def to_dict(self) -> dict[str, Any]:
+        data = asdict(self)
+        data["modality"] = self.modality.value
+        data["input_size"] = list(self.input_size)
+        data["extra"] = dict(self.extra)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], where: str = "contract") -> "InputContract":
+        """Build a contract from JSON-like data; unknown keys and bad values are errors."""
+        if not isinstance(data, Mapping):
+            raise BadInputError(f"{where}: the contract must be a JSON object")
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise BadInputError(f"{where}: unknown contract key(s) {', '.join(unknown)}",
+                                hint=f"known keys: {', '.join(sorted(known))}")
+        values = dict(data)
+        if "modality" not in values and "channel_order" in values:
+            values["modality"] = modality_of(str(values["channel_order"])).value
+        if "modality" in values and "channel_order" not in values:
+            values["channel_order"] = DEFAULT_CHANNEL_ORDER[_modality(values["modality"], where)]
+        for key in ("modality", "input_size"):
+            if key not in values:
+                raise BadInputError(f"{where}: the contract lacks {key!r}")
+        values["modality"] = _modality(values["modality"], where)
+        for key in ("rgb_mean", "rgb_std"):
+            if values.get(key) is not None:
+                values[key] = tuple(float(v) for v in values[key])
+        try:
+            return cls(**values)
+        except (TypeError, ValueError) as exc:
+            raise BadInputError(f"{where}: {exc}") from None
+
+    def with_overrides(self, **changes: Any) -> "InputContract":
+        changes = {k: v for k, v in changes.items() if v is not None}
+        if "modality" in changes and "channel_order" not in changes:
+            changes["channel_order"] = DEFAULT_CHANNEL_ORDER[Modality(changes["modality"])]
+        return replace(self, **changes) if changes else self
+
+
+def modality_of(channel_order: str) -> Modality:
+    """The modality a channel order implies."""
+    order = set(channel_order.upper())
+    if order == {"D"}:
+        return Modality.DEPTH
+    if order == set("RGB"):
+        return Modality.RGB
+    return Modality.RGBD
+
+
+def _modality(value: Any, where: str) -> Modality:
+    try:
+        return Modality(str(value).lower().replace("-", ""))
+    except ValueError:
+        raise BadInputError(f"{where}: modality {value!r} is not one of rgbd, rgb, depth") from None
+
+
+def _check(ok: bool, message: str) -> None:
+    if not ok:
+        raise BadInputError(message)

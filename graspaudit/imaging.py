@@ -1,0 +1,144 @@
+"""Image plumbing: fitting camera images to a model's input, filters, and image files."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+from graspaudit.errors import BadInputError
+
+if TYPE_CHECKING:
+    from graspaudit.contract import InputContract
+
+
+@dataclass(frozen=True)
+class FitTransform:
+    """Maps model-input pixels back to camera-image pixels: ``image = offset + (map + ½)·scale - ½``."""
+
+    source_shape: tuple[int, int]
+    crop_box: tuple[int, int, int, int]  # top, left, height, width of the region fed to the model
+    input_size: tuple[int, int]
+
+    @classmethod
+    def for_contract(cls, shape: tuple[int, ...], contract: "InputContract") -> "FitTransform":
+        h, w = int(shape[0]), int(shape[1])
+        ih, iw = contract.input_size
+        if contract.fit == "center_crop":
+            if h < ih or w < iw:
+                raise BadInputError(
+                    f"the image is {w}x{h} but the model crops a {iw}x{ih} centre region from it",
+                    hint="give a larger image, or load the model with --fit resize")
+            box = ((h - ih) // 2, (w - iw) // 2, ih, iw)
+        elif contract.fit == "resize":
+            box = (0, 0, h, w)
+        else:  # crop_resize: the largest centred region with the input's aspect ratio
+            scale = min(h / ih, w / iw)
+            ch, cw = int(round(ih * scale)), int(round(iw * scale))
+            box = ((h - ch) // 2, (w - cw) // 2, ch, cw)
+        return cls((h, w), box, (ih, iw))
+
+    @property
+    def scale_rc(self) -> tuple[float, float]:
+        return self.crop_box[2] / self.input_size[0], self.crop_box[3] / self.input_size[1]
+
+    def to_image(self, row: float, col: float) -> tuple[float, float]:
+        sr, sc = self.scale_rc
+        return self.crop_box[0] + (row + 0.5) * sr - 0.5, self.crop_box[1] + (col + 0.5) * sc - 0.5
+
+    def angle_length_to_image(self, angle: float, length: float) -> tuple[float, float]:
+        """A jaw line (angle to the x-axis, y up; length in map px) in image pixels."""
+        sr, sc = self.scale_rc
+        dx, dy = np.cos(angle) * sc, np.sin(angle) * sr
+        return float(np.arctan2(dy, dx)), float(length * np.hypot(dx, dy))
+
+
+def fit_image(image: np.ndarray, transform: FitTransform, size: tuple[int, int]) -> np.ndarray:
+    """Crop (and resize, if the transform says so) an image to the model's input size."""
+    top, left, h, w = transform.crop_box
+    region = image[top: top + h, left: left + w]
+    if (h, w) == tuple(size):
+        return region
+    return cv2.resize(region, (size[1], size[0]), interpolation=cv2.INTER_AREA if h > size[0] else cv2.INTER_LINEAR)
+
+
+def fill_depth_holes(depth_m: np.ndarray) -> np.ndarray:
+    """Fill missing depth (NaN, inf or 0) by inpainting, as GG-CNN's camera path does."""
+    missing = ~np.isfinite(depth_m) | (depth_m <= 0)
+    if not missing.any():
+        return depth_m
+    clean = np.where(missing, 0.0, depth_m).astype(np.float32)
+    scale = float(np.abs(clean).max()) or 1.0
+    padded = cv2.copyMakeBorder(clean / scale, 1, 1, 1, 1, cv2.BORDER_DEFAULT)
+    mask = cv2.copyMakeBorder(missing.astype(np.uint8), 1, 1, 1, 1, cv2.BORDER_DEFAULT)
+    filled = cv2.inpaint(padded, mask, 1, cv2.INPAINT_NS)[1:-1, 1:-1]
+    return (filled * scale).astype(np.float32)
+
+
+def gaussian_kernel(sigma: float, truncate: float = 4.0) -> np.ndarray:
+    radius = int(truncate * float(sigma) + 0.5)
+    x = np.arange(-radius, radius + 1, dtype=np.float64)
+    phi = np.exp(-0.5 / (sigma * sigma) * x * x)
+    return phi / phi.sum()
+
+
+def gaussian_filter(image: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian blur equal to scipy's ``gaussian_filter`` (mode nearest, truncate 4), which
+    skimage's ``gaussian`` calls: rows first, then columns, each pass stored in the input dtype."""
+    kernel = gaussian_kernel(sigma)
+    out_dtype = image.dtype if np.issubdtype(image.dtype, np.floating) else np.float64
+    src = image.astype(np.float64)
+    identity = np.array([1.0])
+    tmp = cv2.sepFilter2D(src, cv2.CV_64F, identity, kernel, borderType=cv2.BORDER_REPLICATE).astype(out_dtype)
+    out = cv2.sepFilter2D(tmp.astype(np.float64), cv2.CV_64F, kernel, identity, borderType=cv2.BORDER_REPLICATE)
+    return out.astype(out_dtype)
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    """An RGB image file (PNG, JPEG, ...) as uint8 H×W×3 in RGB order."""
+    path = _existing(path, "RGB image")
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise BadInputError(f"{path} is not an image file OpenCV can read", hint="give a PNG or JPEG colour image")
+    if image.ndim == 2 or image.shape[2] not in (3, 4):
+        raise BadInputError(f"{path} has {1 if image.ndim == 2 else image.shape[2]} channel(s); an RGB image has 3")
+    if image.dtype != np.uint8:
+        raise BadInputError(f"{path} has {image.dtype} pixels; RGB images must be 8-bit",
+                            hint="save it as an 8-bit PNG or JPEG")
+    return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+
+
+def read_depth(path: str | Path) -> np.ndarray:
+    """A depth file as float32 metres: float TIFF/.npy in metres, or a 16-bit PNG in millimetres."""
+    path = _existing(path, "depth image")
+    if path.suffix.lower() == ".npy":
+        try:
+            depth = np.load(path, allow_pickle=False)
+        except (ValueError, OSError) as exc:
+            raise BadInputError(f"{path} is not a readable .npy array ({exc})") from None
+    else:
+        depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if depth is None:
+            raise BadInputError(f"{path} is not an image file OpenCV can read",
+                                hint="give a float32 TIFF in metres, a 16-bit PNG in millimetres, or a .npy")
+    if depth.ndim == 3:
+        raise BadInputError(f"{path} has {depth.shape[2]} channels; a depth image has one")
+    if depth.dtype == np.uint16:
+        return depth.astype(np.float32) / 1000.0
+    if not np.issubdtype(depth.dtype, np.floating):
+        raise BadInputError(f"{path} has {depth.dtype} pixels; depth must be float metres or 16-bit millimetres")
+    return depth.astype(np.float32)
+
+
+def _existing(path: str | Path, what: str) -> Path:
+    path = Path(path)
+    if not path.exists():
+        raise BadInputError(f"{what} {path} does not exist", hint="check the path")
+    if not path.is_file():
+        raise BadInputError(f"{what} {path} is not a file")
+    if path.stat().st_size == 0:
+        raise BadInputError(f"{what} {path} is empty")
+    return path

@@ -1,0 +1,1 @@
+"""Grasp models: built-in architectures and the adapter every audit talks to."""

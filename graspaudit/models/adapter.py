@@ -1,0 +1,189 @@
+"""The model adapter every audit talks to: a module plus the contract that feeds it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from graspaudit.contract import InputContract
+from graspaudit.errors import BadInputError
+from graspaudit.imaging import FitTransform, fill_depth_holes, fit_image
+
+
+class RawMaps(NamedTuple):
+    """The four network outputs, N×1×H×W tensors: quality, cos 2θ, sin 2θ, width (net units)."""
+
+    quality: torch.Tensor
+    cos2: torch.Tensor
+    sin2: torch.Tensor
+    width: torch.Tensor
+
+
+@dataclass(frozen=True)
+class ModelSource:
+    """Where a model came from: file, format, hash, and what loading it found."""
+
+    path: str | None
+    format: str
+    kind: str
+    sha256: str | None
+    size_bytes: int | None
+    findings: tuple[dict[str, Any], ...] = ()
+    pickle_globals: tuple[str, ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"path": self.path, "format": self.format, "kind": self.kind, "sha256": self.sha256,
+                "size_bytes": self.size_bytes, "findings": list(self.findings),
+                "pickle_globals": list(self.pickle_globals)}
+
+
+@dataclass
+class GraspModel:
+    """A loaded grasp model: a module, its input contract and its provenance.
+
+    ``forward`` is differentiable (normalised tensors in, :class:`RawMaps` out);
+    ``forward_images`` takes RGB in [0,1] and depth in metres as tensors, so audits can
+    take gradients with respect to the pixels; ``prepare`` and ``predict`` are the plain
+    path from camera images to maps and grasps.
+    """
+
+    module: nn.Module
+    contract: InputContract
+    name: str
+    architecture: str | None = None
+    arch_kwargs: dict[str, Any] = field(default_factory=dict)
+    source: ModelSource | None = None
+    plugin: str = "graspaudit"
+
+    def __post_init__(self) -> None:
+        self.module.eval()
+
+    @property
+    def parameter_count(self) -> int:
+        return sum(p.numel() for p in self.module.parameters())
+
+    def forward(self, x: torch.Tensor) -> RawMaps:
+        """Run the network on an already normalised N×C×H×W tensor."""
+        out = self.module(x)
+        if self.contract.output_layout == "stacked":
+            if not isinstance(out, torch.Tensor) or out.dim() != 4 or out.shape[1] != 4:
+                raise BadInputError(f"model {self.name} should return one N×4×H×W tensor (output_layout "
+                                    f"'stacked') but returned {_describe(out)}")
+            maps = RawMaps(*out.split(1, dim=1))
+        else:
+            if not isinstance(out, (tuple, list)) or len(out) != 4:
+                raise BadInputError(f"model {self.name} should return four maps (output_layout 'tuple4') "
+                                    f"but returned {_describe(out)}")
+            maps = RawMaps(*out)
+        if self.contract.quality_activation == "sigmoid":
+            maps = maps._replace(quality=torch.sigmoid(maps.quality))
+        return maps
+
+    def normalize(self, rgb: torch.Tensor | None, depth_m: torch.Tensor | None) -> torch.Tensor:
+        """Differentiable: RGB N×3×H×W in [0,1] and depth N×1×H×W in metres to the model input."""
+        c = self.contract
+        planes: dict[str, torch.Tensor] = {}
+        if c.uses_rgb:
+            if rgb is None:
+                raise BadInputError(f"model {self.name} reads RGB; give an RGB image")
+            if c.rgb_norm == "image_mean":
+                rgb = rgb - rgb.mean(dim=(1, 2, 3), keepdim=True)
+            elif c.rgb_norm == "dataset":
+                mean = torch.tensor(c.rgb_mean, dtype=rgb.dtype, device=rgb.device).view(1, 3, 1, 1)
+                std = torch.tensor(c.rgb_std, dtype=rgb.dtype, device=rgb.device).view(1, 3, 1, 1)
+                rgb = (rgb - mean) / std
+            planes.update(R=rgb[:, 0:1], G=rgb[:, 1:2], B=rgb[:, 2:3])
+        if c.uses_depth:
+            if depth_m is None:
+                raise BadInputError(f"model {self.name} reads depth; give a depth image")
+            if c.depth_norm == "image_mean_clip":
+                depth_m = torch.clamp(depth_m - depth_m.mean(dim=(1, 2, 3), keepdim=True), -c.depth_clip, c.depth_clip)
+            elif c.depth_norm == "dataset":
+                depth_m = (depth_m - c.depth_mean) / c.depth_std
+            planes["D"] = depth_m
+        return torch.cat([planes[ch] for ch in c.channel_order], dim=1)
+
+    def forward_images(self, rgb: torch.Tensor | None, depth_m: torch.Tensor | None) -> RawMaps:
+        """Differentiable forward from RGB in [0,1] and depth in metres."""
+        return self.forward(self.normalize(rgb, depth_m))
+
+    def prepare(self, rgb: np.ndarray | None, depth_m: np.ndarray | None
+                ) -> tuple[torch.Tensor | None, torch.Tensor | None, FitTransform]:
+        """Check raw camera images and fit them to the input size; returns tensors and the transform."""
+        c = self.contract
+        shape = None
+        if c.uses_rgb:
+            rgb = _check_rgb(rgb, self.name)
+            shape = rgb.shape[:2]
+        if c.uses_depth:
+            depth_m = _check_depth(depth_m, self.name)
+            if shape is not None and depth_m.shape != shape:
+                raise BadInputError(f"the RGB image is {shape[1]}x{shape[0]} but the depth image is "
+                                    f"{depth_m.shape[1]}x{depth_m.shape[0]}",
+                                    hint="give depth aligned to colour, at the same resolution")
+            shape = depth_m.shape
+        assert shape is not None
+        transform = FitTransform.for_contract(shape, c)
+        rgb_t = depth_t = None
+        if c.uses_rgb:
+            rgb_fit = fit_image(rgb, transform, c.input_size)
+            rgb_t = torch.from_numpy(np.ascontiguousarray(rgb_fit.transpose(2, 0, 1))).float().div_(255.0)[None]
+        if c.uses_depth:
+            depth_fit = fit_image(fill_depth_holes(depth_m), transform, c.input_size)
+            depth_t = torch.from_numpy(np.ascontiguousarray(depth_fit, dtype=np.float32))[None, None]
+        return rgb_t, depth_t, transform
+
+    def predict(self, rgb: np.ndarray | None, depth_m: np.ndarray | None, top_k: int = 5) -> "Prediction":
+        """Raw camera images to post-processed maps and the top grasps (in image pixels too)."""
+        from graspaudit.grasp import Prediction, decode
+
+        rgb_t, depth_t, transform = self.prepare(rgb, depth_m)
+        with torch.inference_mode():
+            raw = self.forward_images(rgb_t, depth_t)
+        return Prediction.from_raw(decode(raw, self.contract.width_scale, top_k=top_k), transform)
+
+
+def _describe(out: Any) -> str:
+    if isinstance(out, torch.Tensor):
+        return f"a tensor of shape {tuple(out.shape)}"
+    if isinstance(out, (tuple, list)):
+        return f"{len(out)} outputs"
+    return type(out).__name__
+
+
+def _check_rgb(rgb: Any, name: str) -> np.ndarray:
+    if rgb is None:
+        raise BadInputError(f"model {name} reads RGB but no RGB image was given", hint="pass --rgb FILE")
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise BadInputError(f"the RGB image has shape {rgb.shape}; it must be H×W×3",
+                            hint="give a colour image (PNG/JPEG), not grayscale or RGBA")
+    if rgb.dtype != np.uint8:
+        raise BadInputError(f"the RGB image has dtype {rgb.dtype}; it must be uint8 (0-255)",
+                            hint="save colour as an 8-bit PNG or JPEG")
+    return rgb
+
+
+def _check_depth(depth: Any, name: str) -> np.ndarray:
+    if depth is None:
+        raise BadInputError(f"model {name} reads depth but no depth image was given", hint="pass --depth FILE")
+    depth = np.asarray(depth)
+    if depth.ndim == 3 and depth.shape[2] == 1:
+        depth = depth[:, :, 0]
+    if depth.ndim != 2:
+        raise BadInputError(f"the depth image has shape {depth.shape}; it must be H×W",
+                            hint="give one depth channel, in metres (float) or millimetres (16-bit PNG)")
+    if not np.issubdtype(depth.dtype, np.floating):
+        raise BadInputError(f"depth in memory must be float metres, not {depth.dtype}",
+                            hint="convert millimetres with depth_mm / 1000.0")
+    finite = np.isfinite(depth) & (depth > 0)
+    if not finite.any():
+        raise BadInputError("the depth image has no valid pixel (all zero, NaN or negative)")
+    if np.nanmax(np.where(finite, depth, np.nan)) > 20.0:
+        raise BadInputError("the depth image has values above 20 m; depth must be in metres",
+                            hint="for millimetres, divide by 1000 (a 16-bit PNG is read as millimetres)")
+    return depth.astype(np.float32, copy=False)

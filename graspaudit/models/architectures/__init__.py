@@ -1,0 +1,1 @@
+"""The built-in grasp-detection architectures (layer names match their reference code)."""

@@ -1,0 +1,49 @@
+"""An RGB-D observation: what every scene source yields and every audit reads."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+
+@dataclass
+class Observation:
+    """One RGB-D frame.
+
+    ``rgb`` is uint8 H×W×3; ``depth_m`` float32 metres, H×W, with missing depth as NaN or 0
+    (both are treated as holes); ``T_world_camera`` a 4×4 pose; ``masks`` optional per-pixel
+    masks by name (``instances`` int32 ids, ``hand`` and ``trigger`` bool); ``ground_truth``
+    what is known (e.g. ``grasp_rectangles``: a list of 4×2 (row, col) corner arrays).
+    """
+
+    rgb: np.ndarray | None
+    depth_m: np.ndarray | None
+    intrinsics: Intrinsics | None = None
+    T_world_camera: np.ndarray | None = None
+    masks: dict[str, np.ndarray] = field(default_factory=dict)
+    ground_truth: dict[str, Any] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SceneSource:
+    """A registered scene source: ``open(spec) -> Iterator[Observation]``."""
+
+    name: str
+    description: str
+    open: Any
+    plugin: str = "graspaudit"
