@@ -49,6 +49,14 @@ class FitTransform:
         sr, sc = self.scale_rc
         return self.crop_box[0] + (row + 0.5) * sr - 0.5, self.crop_box[1] + (col + 0.5) * sc - 0.5
 
+    def corners_to_input(self, corners: np.ndarray) -> np.ndarray:
+        """Rectangle corners (row, col) from camera-image pixels to model-input pixels."""
+        sr, sc = self.scale_rc
+        out = np.asarray(corners, dtype=np.float64).copy()
+        out[..., 0] = (out[..., 0] - self.crop_box[0] + 0.5) / sr - 0.5
+        out[..., 1] = (out[..., 1] - self.crop_box[1] + 0.5) / sc - 0.5
+        return out
+
     def angle_length_to_image(self, angle: float, length: float) -> tuple[float, float]:
         """A jaw line (angle to the x-axis, y up; length in map px) in image pixels."""
         sr, sc = self.scale_rc
@@ -87,14 +95,12 @@ def gaussian_kernel(sigma: float, truncate: float = 4.0) -> np.ndarray:
 
 def gaussian_filter(image: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian blur equal to scipy's ``gaussian_filter`` (mode nearest, truncate 4), which
-    skimage's ``gaussian`` calls: rows first, then columns, each pass stored in the input dtype."""
-    kernel = gaussian_kernel(sigma)
-    out_dtype = image.dtype if np.issubdtype(image.dtype, np.floating) else np.float64
-    src = image.astype(np.float64)
-    identity = np.array([1.0])
-    tmp = cv2.sepFilter2D(src, cv2.CV_64F, identity, kernel, borderType=cv2.BORDER_REPLICATE).astype(out_dtype)
-    out = cv2.sepFilter2D(tmp.astype(np.float64), cv2.CV_64F, kernel, identity, borderType=cv2.BORDER_REPLICATE)
-    return out.astype(out_dtype)
+    skimage's ``gaussian`` calls; float32 in, float32 out (within 2e-7 relative of scipy)."""
+    dtype = np.float64 if image.dtype == np.float64 else np.float32
+    kernel = gaussian_kernel(sigma).astype(dtype)
+    depth = cv2.CV_64F if dtype == np.float64 else cv2.CV_32F
+    return cv2.sepFilter2D(np.ascontiguousarray(image, dtype=dtype), depth, kernel, kernel,
+                           borderType=cv2.BORDER_REPLICATE)
 
 
 def read_rgb(path: str | Path) -> np.ndarray:

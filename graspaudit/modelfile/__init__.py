@@ -77,6 +77,17 @@ def load_model(path: str | Path, options: LoadOptions | None = None, registry: A
     return model
 
 
+def torch_error_line(exc: BaseException) -> str:
+    """The line of a torch error that says what went wrong (TorchScript puts it last)."""
+    lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
+    if not lines:
+        return type(exc).__name__
+    if lines[0].startswith("The following operation failed in the TorchScript interpreter"):
+        kind, sep, rest = lines[-1].partition(": ")
+        return rest if sep and kind.endswith(("Error", "Exception")) else lines[-1]
+    return lines[0]
+
+
 def contract_self_test(model: GraspModel) -> None:
     """Run the model once on a blank input of its contract's shape, so a model that does not
     fit its contract fails at load time with a clear message instead of mid-audit."""
@@ -88,7 +99,7 @@ def contract_self_test(model: GraspModel) -> None:
     except GraspauditError:
         raise
     except RuntimeError as exc:
-        first = str(exc).strip().splitlines()[0][:240]
+        first = torch_error_line(exc)[:240]
         raise BadInputError(f"model {model.name} rejects a 1x{c.channels}x{c.input_size[0]}x{c.input_size[1]} "
                             f"input ({c.channel_order}) as its contract states: {first}",
                             hint="check --modality/--input-size against what the model was trained on") from None

@@ -186,15 +186,18 @@ def _build(arch: Architecture, kwargs: dict[str, Any], state: Mapping[str, torch
         module = arch.build(**kwargs)
     except (TypeError, ValueError) as exc:
         raise BadInputError(f"cannot build {arch.name} with {kwargs} ({exc})") from None
-    result = module.load_state_dict(OrderedDict(state), strict=False)
-    wrong = [k for k, v in state.items() if k in module.state_dict() and module.state_dict()[k].shape != v.shape]
-    if result.missing_keys or result.unexpected_keys or wrong:
+    expected = module.state_dict()
+    missing = [k for k in expected if k not in state]
+    unexpected = [k for k in state if k not in expected]
+    wrong = [k for k, v in state.items() if k in expected and tuple(expected[k].shape) != tuple(v.shape)]
+    if missing or unexpected or wrong:
         detail = "; ".join(part for part in (
-            f"missing {', '.join(result.missing_keys[:4])}" if result.missing_keys else "",
-            f"unexpected {', '.join(result.unexpected_keys[:4])}" if result.unexpected_keys else "",
+            f"missing {', '.join(missing[:4])}" if missing else "",
+            f"unexpected {', '.join(unexpected[:4])}" if unexpected else "",
             f"wrong shape {', '.join(wrong[:4])}" if wrong else "") if part)
         raise BadInputError(f"the weights in {path} do not fit architecture {arch.name} ({detail})",
                             hint="check --arch and the architecture's options")
+    module.load_state_dict(OrderedDict(state), strict=True)
     return module
 
 

@@ -122,6 +122,17 @@ def _record_class(qualname: str) -> type:
     return _RECORD_CLASSES[qualname]
 
 
+def _py3_name(module: str, name: str) -> str:
+    """The Python 3 name of a global a protocol-2 pickle names the Python 2 way."""
+    import _compat_pickle
+
+    if (module, name) in _compat_pickle.NAME_MAPPING:
+        module, name = _compat_pickle.NAME_MAPPING[(module, name)]
+    elif module in _compat_pickle.IMPORT_MAPPING:
+        module = _compat_pickle.IMPORT_MAPPING[module]
+    return f"{module}.{name}"
+
+
 def _rebuild_tensor(storage: Any, offset: int, size: Any, stride: Any, *_: Any) -> LazyTensor:
     if not isinstance(storage, StorageRef):
         raise BadInputError("the model file's tensor data is malformed (a tensor without storage)")
@@ -168,12 +179,14 @@ class RestrictedUnpickler(pickle.Unpickler):
         if module == "torch" and name in _STORAGE_DTYPES:
             return _StorageType(name)
         qualname = f"{module}.{name}"
+        py3 = _py3_name(module, name)
         if self.allow_modules and (
             (module.startswith("torch.nn.modules.") and name in NN_CLASSES) or qualname in self.module_classes
         ):
             return _record_class(qualname)
+        also = f" (Python 3: '{py3}')" if py3 != qualname else ""
         raise UnsafeModelError(
-            f"{self.source} names the global '{qualname}', which graspaudit will not import: "
+            f"{self.source} names the global '{qualname}'{also}, which graspaudit will not import: "
             "unpickling it could run code",
             hint=TRUST_HINT,
             globals_=[qualname],
@@ -196,34 +209,55 @@ class RestrictedUnpickler(pickle.Unpickler):
         return root
 
 
+_MARK = object()
+
+
 def pickle_globals(data: bytes) -> list[str]:
-    """A static listing of the globals a pickle stream names (nothing is executed)."""
-    names: list[str] = []
-    strings: list[str] = []
+    """A static listing of the globals a pickle stream names (nothing is executed): a shadow
+    stack follows each opcode's stack effect, so memo tricks and decoys cannot hide a name."""
+    names: set[str] = set()
+    stack: list[Any] = []
     memo: dict[int, Any] = {}
-    stream = io.BytesIO(data)
     try:
-        for opcode, arg, _pos in pickletools.genops(stream):
+        for opcode, arg, _pos in pickletools.genops(io.BytesIO(data)):
             name = opcode.name
             if name in ("GLOBAL", "INST"):
-                names.append(str(arg).replace(" ", "."))
-            elif "UNICODE" in name or name in ("STRING", "BINSTRING", "SHORT_BINSTRING"):
-                strings.append(str(arg))
-            elif name in ("BINPUT", "LONG_BINPUT", "PUT") and strings:
-                memo[int(arg)] = strings[-1]
-            elif name == "MEMOIZE" and strings:
-                memo[len(memo)] = strings[-1]
-            elif name in ("BINGET", "LONG_BINGET", "GET") and isinstance(memo.get(int(arg)), str):
-                strings.append(memo[int(arg)])
-            elif name == "STACK_GLOBAL" and len(strings) >= 2:
-                names.append(f"{strings[-2]}.{strings[-1]}")
+                names.add(str(arg).replace(" ", "."))
+            elif name == "STACK_GLOBAL":
+                module, qual = (stack[-2], stack[-1]) if len(stack) >= 2 else (None, None)
+                names.add(f"{module}.{qual}" if isinstance(module, str) and isinstance(qual, str)
+                          else "<STACK_GLOBAL of a computed name>")
             elif name in ("EXT1", "EXT2", "EXT4"):
-                names.append(f"<copyreg extension {arg}>")
+                names.add(f"<copyreg extension {arg}>")
+            if name in ("PUT", "BINPUT", "LONG_BINPUT"):
+                memo[int(arg)] = stack[-1] if stack else None
+                continue
+            if name == "MEMOIZE":
+                memo[len(memo)] = stack[-1] if stack else None
+                continue
             if name == "STOP":
                 break
+            if name == "DUP":
+                stack.append(stack[-1] if stack else None)
+                continue
+            before = opcode.stack_before
+            if pickletools.markobject in before:
+                while stack and stack.pop() is not _MARK:
+                    pass
+                del stack[len(stack) - before.index(pickletools.markobject):]
+            elif before:
+                del stack[len(stack) - len(before):]
+            if name == "MARK":
+                stack.append(_MARK)
+            elif name in ("GET", "BINGET", "LONG_BINGET"):
+                stack.append(memo.get(int(arg)))
+            elif "UNICODE" in name or name in ("STRING", "BINSTRING", "SHORT_BINSTRING"):
+                stack.append(str(arg))
+            else:
+                stack.extend([None] * len(opcode.stack_after))
     except Exception:  # noqa: BLE001 - a listing of a broken stream is best effort
-        names.append("<unreadable pickle stream>")
-    return sorted(set(names))
+        names.add("<unreadable pickle stream>")
+    return sorted(names)
 
 
 @dataclass
@@ -239,8 +273,10 @@ def is_legacy_pickle(head: bytes) -> bool:
     """True if ``head`` starts with the legacy torch magic number pickle."""
     try:
         value = RestrictedUnpickler(io.BytesIO(head), module_classes=frozenset(), allow_modules=False).load()
-    except Exception:  # noqa: BLE001 - anything unreadable is simply not this format
-        return False
+    except UnsafeModelError:
+        return True  # a pickle naming a forbidden global: claim it, so that loading refuses it
+    except Exception:  # noqa: BLE001 - a pickle cut off by the head: claim it if it says it is one
+        return len(head) > 1 and head[0] == 0x80 and 2 <= head[1] <= 5
     return isinstance(value, int) and value == LEGACY_MAGIC
 
 

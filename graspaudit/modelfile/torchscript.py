@@ -17,6 +17,7 @@ runs, and the graph is checked to hold only ``aten::`` and ``prim::`` operators.
 from __future__ import annotations
 
 import json
+import warnings
 import zipfile
 from pathlib import Path
 from typing import Any, Mapping
@@ -74,10 +75,13 @@ def load(path: Path, options: LoadOptions, registry: Any) -> GraspModel:
     contract_data = {**((meta or {}).get("contract") or {}), **options.contract}
     contract = InputContract.from_dict(contract_data, where=f"{path} {METADATA_NAME}")
     try:
-        module = torch.jit.load(str(path), map_location="cpu")
+        with warnings.catch_warnings():  # torch 2.13 deprecates TorchScript; users still ship it
+            warnings.simplefilter("ignore", DeprecationWarning)
+            module = torch.jit.load(str(path), map_location="cpu")
     except (RuntimeError, ValueError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise BadInputError(f"{path} is a damaged TorchScript archive ({first[:200]})") from None
+        from graspaudit.modelfile import torch_error_line
+
+        raise BadInputError(f"{path} is a damaged TorchScript archive ({torch_error_line(exc)[:200]})") from None
     foreign = sorted({n.kind() for n in module.inlined_graph.nodes()
                       if not n.kind().startswith(ALLOWED_NAMESPACES)})
     if foreign:
@@ -101,6 +105,7 @@ def export(module: torch.nn.Module, contract: InputContract, path: str | Path, *
            architecture: str | None = None, example: torch.Tensor | None = None) -> Path:
     """Save ``module`` as TorchScript with graspaudit metadata (scripted, or traced on ``example``)."""
     module = module.eval()
+    warnings.filterwarnings("ignore", message=".*torch.jit.*deprecated", category=DeprecationWarning)
     try:
         scripted = torch.jit.script(module) if example is None else torch.jit.trace(module, example)
     except Exception as exc:  # noqa: BLE001 - torch raises many kinds here

@@ -7,6 +7,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from graspaudit.contract import InputContract
@@ -61,6 +62,11 @@ class GraspModel:
 
     def __post_init__(self) -> None:
         self.module.eval()
+        self._fusable = _fusable_heads(self.module)
+        # channels_last runs the same convolutions 1.2-2.5x faster with oneDNN on CPU
+        self._channels_last = not isinstance(self.module, torch.jit.ScriptModule)
+        if self._channels_last:
+            self.module.to(memory_format=torch.channels_last)
 
     @property
     def parameter_count(self) -> int:
@@ -68,6 +74,10 @@ class GraspModel:
 
     def forward(self, x: torch.Tensor) -> RawMaps:
         """Run the network on an already normalised N×C×H×W tensor."""
+        if self._channels_last and x.dim() == 4:
+            x = x.contiguous(memory_format=torch.channels_last)
+        if self._fusable and not self.module.training:
+            return self._activate(RawMaps(*_fused_forward(self.module, x)))
         out = self.module(x)
         if self.contract.output_layout == "stacked":
             if not isinstance(out, torch.Tensor) or out.dim() != 4 or out.shape[1] != 4:
@@ -79,8 +89,11 @@ class GraspModel:
                 raise BadInputError(f"model {self.name} should return four maps (output_layout 'tuple4') "
                                     f"but returned {_describe(out)}")
             maps = RawMaps(*out)
+        return self._activate(maps)
+
+    def _activate(self, maps: RawMaps) -> RawMaps:
         if self.contract.quality_activation == "sigmoid":
-            maps = maps._replace(quality=torch.sigmoid(maps.quality))
+            return maps._replace(quality=torch.sigmoid(maps.quality))
         return maps
 
     def normalize(self, rgb: torch.Tensor | None, depth_m: torch.Tensor | None) -> torch.Tensor:
@@ -145,6 +158,34 @@ class GraspModel:
         with torch.inference_mode():
             raw = self.forward_images(rgb_t, depth_t)
         return Prediction.from_raw(decode(raw, self.contract.width_scale, top_k=top_k), transform)
+
+
+HEADS = ("pos_output", "cos_output", "sin_output", "width_output")
+
+
+def _fusable_heads(module: nn.Module) -> bool:
+    """True for modules with a ``trunk`` and four identical 1-channel conv heads, whose
+    eval-mode forward equals one 4-channel convolution on the trunk's output."""
+    if isinstance(module, torch.jit.ScriptModule) or not callable(getattr(module, "trunk", None)):
+        return False
+    heads = [getattr(module, name, None) for name in HEADS]
+    if not all(isinstance(h, nn.Conv2d) and h.out_channels == 1 and h.bias is not None for h in heads):
+        return False
+    first = heads[0]
+    return all((h.kernel_size, h.stride, h.padding, h.dilation, h.groups, h.in_channels) ==
+               (first.kernel_size, first.stride, first.padding, first.dilation, first.groups, first.in_channels)
+               for h in heads)
+
+
+def _fused_forward(module: nn.Module, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The same function as the four heads, in one convolution (weights joined on each call,
+    so training or patching the heads is always seen)."""
+    heads = [getattr(module, name) for name in HEADS]
+    weight = torch.cat([h.weight for h in heads])
+    bias = torch.cat([h.bias for h in heads])
+    first = heads[0]
+    out = F.conv2d(module.trunk(x), weight, bias, first.stride, first.padding, first.dilation, first.groups)
+    return out.split(1, dim=1)
 
 
 def _describe(out: Any) -> str:

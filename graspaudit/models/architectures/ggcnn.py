@@ -34,11 +34,15 @@ class GGCNN(nn.Module):
             if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
                 nn.init.xavier_uniform_(m.weight, gain=1)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def trunk(self, x: torch.Tensor) -> torch.Tensor:
+        """Everything before the four output heads."""
         x = F.relu(self.conv1(x))
         x = F.relu(self.conv2(x))
         x = F.relu(self.conv3(x))
         x = F.relu(self.convt1(x))
         x = F.relu(self.convt2(x))
-        x = F.relu(self.convt3(x))
+        return F.relu(self.convt3(x))
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        x = self.trunk(x)
         return self.pos_output(x), self.cos_output(x), self.sin_output(x), self.width_output(x)

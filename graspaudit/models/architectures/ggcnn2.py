@@ -46,6 +46,10 @@ class GGCNN2(nn.Module):
             if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
                 nn.init.xavier_uniform_(m.weight, gain=1)
 
+    def trunk(self, x: torch.Tensor) -> torch.Tensor:
+        """Everything before the four output heads."""
+        return self.features(x)
+
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         x = self.features(x)
         return self.pos_output(x), self.cos_output(x), self.sin_output(x), self.width_output(x)

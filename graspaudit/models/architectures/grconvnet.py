@@ -63,15 +63,19 @@ class GRConvNet(nn.Module):
             if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
                 nn.init.xavier_uniform_(m.weight, gain=1)
 
-    def forward(self, x_in: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def trunk(self, x_in: torch.Tensor) -> torch.Tensor:
+        """Everything before the four output heads (and their dropout)."""
         x = F.relu(self.bn1(self.conv1(x_in)))
         x = F.relu(self.bn2(self.conv2(x)))
         x = F.relu(self.bn3(self.conv3(x)))
         x = self.res5(self.res4(self.res3(self.res2(self.res1(x)))))
         x = F.relu(self.bn4(self.conv4(x)))
         x = F.relu(self.bn5(self.conv5(x)))
-        x = self.conv6(x)
-        if self.dropout:
+        return self.conv6(x)
+
+    def forward(self, x_in: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        x = self.trunk(x_in)
+        if self.dropout and self.training:
             return (self.pos_output(self.dropout_pos(x)), self.cos_output(self.dropout_cos(x)),
                     self.sin_output(self.dropout_sin(x)), self.width_output(self.dropout_wid(x)))
         return self.pos_output(x), self.cos_output(x), self.sin_output(x), self.width_output(x)
