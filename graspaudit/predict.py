@@ -52,13 +52,15 @@ def render_prediction(prediction: Prediction, observation: Observation, model: G
         view = cv2.resize(view, (size[1], size[0]))
     q = np.clip(prediction.maps.quality, 0, 1)
     heat = cv2.cvtColor(cv2.applyColorMap((q * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS), cv2.COLOR_BGR2RGB)
+    zoom = max(1, 320 // max(size))  # small inputs are drawn larger, so the grasps stay legible
     panels = []
-    for panel in (view.copy(), heat):
+    for panel in (view, heat):
+        panel = cv2.resize(panel, (size[1] * zoom, size[0] * zoom), interpolation=cv2.INTER_NEAREST)
         for rank, g in enumerate(prediction.grasps):
-            pts = np.round(g.corners[:, ::-1]).astype(np.int32)  # (x, y) for OpenCV
+            pts = np.round((g.corners[:, ::-1] + 0.5) * zoom - 0.5).astype(np.int32)  # (x, y) for OpenCV
             colour = (255, 40, 40) if rank == 0 else (255, 200, 0)
             cv2.polylines(panel, [pts], True, colour, 2 if rank == 0 else 1)
-            cv2.circle(panel, (g.col, g.row), 2, colour, -1)
+            cv2.circle(panel, (int((g.col + 0.5) * zoom), int((g.row + 0.5) * zoom)), 2 + zoom, colour, -1)
         panels.append(panel)
     image = np.concatenate(panels, axis=1)
     out = Path(out)
