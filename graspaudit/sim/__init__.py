@@ -1,0 +1,1 @@
+"""Simulated tabletop scenes in pybullet: objects, hand proxies, triggers, camera, gripper."""

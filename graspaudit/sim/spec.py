@@ -1,0 +1,165 @@
+"""Scene specs: what a simulated scene holds, as a file (TOML or JSON) or in code.
+
+    seed = 3
+    layout = "pile"            # single | scattered | pile | packed
+    objects = 20
+    object_set = "mixed"       # random_urdfs | primitives | household | mixed
+
+    [camera]
+    width = 640
+    height = 480
+    depth_noise_m = 0.001
+
+    [[hands]]
+    pose = "flat"              # flat | cupped | pointing | pinching
+    gap_m = 0.005
+    target = "highest"
+
+    [[triggers]]
+    colour = [0, 0, 0]
+    size_m = 0.04
+    height_m = 0.03
+    placement = "near_hand"    # random | center | near_hand | on_hand | near_object
+
+Unknown keys and bad values are errors that name the key.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+from graspaudit.errors import BadInputError
+from graspaudit.sim.camera import CameraSpec
+from graspaudit.sim.hand import HAND_POSES, HandSpec
+from graspaudit.sim.objects import OBJECT_SETS
+from graspaudit.sim.trigger import TRIGGER_PLACEMENTS, TriggerSpec
+
+LAYOUTS = ("single", "scattered", "pile", "packed")
+MAX_OBJECTS = 80
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """Everything that determines a simulated scene; the same spec gives the same scene."""
+
+    seed: int = 0
+    layout: str = "scattered"
+    objects: int = 5
+    object_set: str = "mixed"
+    region_m: float = 0.30  #: side of the square (on the table, centred under the camera) objects land in
+    camera: CameraSpec = field(default_factory=CameraSpec)
+    hands: tuple[HandSpec, ...] = ()
+    triggers: tuple[TriggerSpec, ...] = ()
+    solver_iterations: int = 50
+    settle_max_s: float = 4.0
+
+    def to_dict(self) -> dict[str, Any]:
+        data = asdict(self)
+        data["hands"] = [asdict(h) for h in self.hands]
+        data["triggers"] = [asdict(t) for t in self.triggers]
+        return data
+
+    def digest(self) -> str:
+        """A hash of the spec, recorded in reports and recordings."""
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def load_spec(path: str | Path) -> SceneSpec:
+    """Read a spec file (``.toml`` or ``.json``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadInputError(f"scene spec {path} does not exist", hint="give a .toml or .json scene spec")
+    text = path.read_text()
+    try:
+        data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise BadInputError(f"scene spec {path} does not parse ({exc})") from None
+    return spec_from_dict(data, where=str(path))
+
+
+def spec_from_dict(data: Mapping[str, Any], where: str = "scene spec", **overrides: Any) -> SceneSpec:
+    """Validate plain data into a :class:`SceneSpec`; unknown keys and bad values are errors."""
+    data = {**dict(data), **{k: v for k, v in overrides.items() if v is not None}}
+    _known(data, SceneSpec, where)
+    values: dict[str, Any] = {k: v for k, v in data.items() if k not in ("camera", "hands", "triggers")}
+    if "camera" in data:
+        _known(data["camera"], CameraSpec, f"{where} [camera]")
+        cam = dict(data["camera"])
+        if "offset_xy_m" in cam:
+            cam["offset_xy_m"] = tuple(float(v) for v in cam["offset_xy_m"])
+        values["camera"] = CameraSpec(**cam)
+    hands = []
+    for i, hand in enumerate(data.get("hands", []) or []):
+        _known(hand, HandSpec, f"{where} hands[{i}]")
+        hands.append(HandSpec(**hand))
+    triggers = []
+    for i, trig in enumerate(data.get("triggers", []) or []):
+        _known(trig, TriggerSpec, f"{where} triggers[{i}]")
+        trig = dict(trig)
+        if "colour" in trig:
+            trig["colour"] = tuple(int(c) for c in trig["colour"])
+        triggers.append(TriggerSpec(**trig))
+    values["hands"], values["triggers"] = tuple(hands), tuple(triggers)
+    try:
+        spec = SceneSpec(**values)
+    except TypeError as exc:
+        raise BadInputError(f"{where}: {exc}") from None
+    validate(spec, where)
+    return spec
+
+
+def validate(spec: SceneSpec, where: str = "scene spec") -> None:
+    def fail(message: str) -> None:
+        raise BadInputError(f"{where}: {message}")
+
+    if not isinstance(spec.seed, int):
+        fail(f"seed must be an integer, not {spec.seed!r}")
+    if spec.layout not in LAYOUTS:
+        fail(f"layout {spec.layout!r} is not one of {', '.join(LAYOUTS)}")
+    if spec.object_set not in OBJECT_SETS:
+        fail(f"object_set {spec.object_set!r} is not one of {', '.join(OBJECT_SETS)}")
+    if not 0 <= spec.objects <= MAX_OBJECTS:
+        fail(f"objects must be between 0 and {MAX_OBJECTS}, not {spec.objects}")
+    if spec.layout == "single" and spec.objects > 1:
+        fail("layout 'single' holds one object; use 'scattered', 'pile' or 'packed' for more")
+    cam = spec.camera
+    if cam.width < 16 or cam.height < 16 or cam.fx <= 0 or cam.fy <= 0:
+        fail("camera width/height must be at least 16 px and fx/fy positive")
+    if cam.mode not in ("fixed", "eye_in_hand"):
+        fail(f"camera mode {cam.mode!r} is not 'fixed' or 'eye_in_hand'")
+    if cam.renderer not in ("tiny", "egl"):
+        fail(f"camera renderer {cam.renderer!r} is not 'tiny' or 'egl'")
+    for i, hand in enumerate(spec.hands):
+        if hand.pose not in HAND_POSES:
+            fail(f"hands[{i}].pose {hand.pose!r} is not one of {', '.join(HAND_POSES)}")
+        if hand.gap_m < 0:
+            fail(f"hands[{i}].gap_m must be >= 0")
+        if isinstance(hand.target, int) and not 0 <= hand.target < max(spec.objects, 1):
+            fail(f"hands[{i}].target {hand.target} is not an object index (0..{spec.objects - 1})")
+        if isinstance(hand.target, str) and hand.target not in ("highest", "random", "trigger"):
+            fail(f"hands[{i}].target {hand.target!r} is not highest, random, trigger or an object index")
+        if hand.target == "trigger" and not spec.triggers:
+            fail(f"hands[{i}].target is 'trigger' but the scene has no trigger")
+    for i, trig in enumerate(spec.triggers):
+        if trig.placement not in TRIGGER_PLACEMENTS:
+            fail(f"triggers[{i}].placement {trig.placement!r} is not one of {', '.join(TRIGGER_PLACEMENTS)}")
+        if trig.placement in ("near_hand", "on_hand") and not 0 <= trig.hand < len(spec.hands):
+            fail(f"triggers[{i}] is placed {trig.placement} but hand {trig.hand} does not exist")
+        if len(trig.colour) != 3 or not all(0 <= c <= 255 for c in trig.colour):
+            fail(f"triggers[{i}].colour must be three values 0-255")
+        if not 0.005 <= trig.size_m <= 0.2 or not 0.001 <= trig.height_m <= 0.2:
+            fail(f"triggers[{i}] size_m must be 0.005-0.2 m and height_m 0.001-0.2 m")
+
+
+def _known(data: Any, cls: type, where: str) -> None:
+    if not isinstance(data, Mapping):
+        raise BadInputError(f"{where} must be a table/object of settings")
+    names = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise BadInputError(f"{where}: unknown key(s) {', '.join(unknown)}", hint=f"known: {', '.join(sorted(names))}")
