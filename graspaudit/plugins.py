@@ -18,6 +18,7 @@ LOAD_ENV = "GRASPAUDIT_LOAD_PLUGINS"
 DEFAULT_PLUGINS = (
     "graspaudit.default_plugins.builtin_models",
     "graspaudit.default_plugins.builtin_scenes",
+    "graspaudit.default_plugins.builtin_sim",
     "graspaudit.default_plugins.builtin_checks",
     "graspaudit.default_plugins.builtin_reporters",
 )

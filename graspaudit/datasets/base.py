@@ -133,7 +133,7 @@ class GraspDataset(ABC):
         try:
             return self._load(sample)
         except BadInputError as exc:
-            raise BadInputError(f"{self.title} sample {sample.id}: {exc.message}", hint=exc.hint or SKIP_HINT) from None
+            raise BadInputError(exc.message, hint=exc.hint or SKIP_HINT) from None
 
     def _read_or_skip(self, sample: Sample) -> Observation | None:
         try:

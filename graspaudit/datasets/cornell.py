@@ -171,7 +171,8 @@ def write_cornell(observations: Iterable[Observation], out_dir: str | Path, star
     return written
 
 
-def _checked(obs: Observation, n: int, allow_empty: bool) -> tuple[np.ndarray, np.ndarray, list[np.ndarray], list[np.ndarray] | None]:
+def _checked(obs: Observation, n: int,
+             allow_empty: bool) -> tuple[np.ndarray, np.ndarray, list[np.ndarray], list[np.ndarray] | None]:
     what = f"observation {n}"
     rgb, depth = obs.rgb, obs.depth_m
     if rgb is None or depth is None:
@@ -183,7 +184,8 @@ def _checked(obs: Observation, n: int, allow_empty: bool) -> tuple[np.ndarray, n
     if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.floating):
         raise BadInputError(f"{what}: depth must be float HxW metres, not {depth.dtype} {depth.shape}")
     if depth.shape != rgb.shape[:2]:
-        raise BadInputError(f"{what}: depth is {depth.shape[1]}x{depth.shape[0]} but RGB is {rgb.shape[1]}x{rgb.shape[0]}")
+        raise BadInputError(f"{what}: depth is {depth.shape[1]}x{depth.shape[0]} but RGB is "
+                            f"{rgb.shape[1]}x{rgb.shape[0]}")
     rects = _rects(obs.ground_truth.get("grasp_rectangles") or [], what)
     if not rects and not allow_empty:
         raise BadInputError(f"{what} has no grasp rectangles; skumra/robotic-grasping's Cornell loader fails on "
@@ -198,7 +200,8 @@ def _rects(items, what: str) -> list[np.ndarray]:
     for i, rect in enumerate(items):
         rect = np.asarray(rect, dtype=np.float64)
         if rect.shape != (4, 2):
-            raise BadInputError(f"{what}: grasp rectangle {i} has shape {rect.shape}; rectangles are 4x2 (row, col) corners")
+            raise BadInputError(f"{what}: grasp rectangle {i} has shape {rect.shape}; "
+                                "rectangles are 4x2 (row, col) corners")
         if not np.isfinite(rect).all():
             raise BadInputError(f"{what}: grasp rectangle {i} has a non-finite corner")
         out.append(rect)

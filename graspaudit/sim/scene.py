@@ -49,6 +49,8 @@ class SimScene:
     camera: Camera | None = None
     rng: np.random.Generator | None = None
     table: int = -1
+    gripper: Any = None
+    removed: list[str] = field(default_factory=list)
 
     def of_kind(self, kind: str) -> list[Body]:
         return [b for b in self.bodies if b.kind == kind]
@@ -110,6 +112,7 @@ def build_scene(spec: SceneSpec) -> SimScene:
         _setup_world(scene)
         _place_objects(scene)
         settle(scene)
+        _remove_fallen(scene)
         early = [t for t in spec.triggers if t.placement in ("random", "center", "near_object")]
         late = [t for t in spec.triggers if t not in early]
         for trig in early:
@@ -139,6 +142,8 @@ def _setup_world(scene: SimScene) -> None:
     col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=TABLE_HALF_M, physicsClientId=c)
     vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=TABLE_HALF_M, rgbaColor=TABLE_RGBA, physicsClientId=c)
     scene.table = pb.createMultiBody(0, col, vis, [0, 0, -TABLE_HALF_M[2]], physicsClientId=c)
+    pb.changeDynamics(scene.table, -1, lateralFriction=0.8, rollingFriction=0.002, spinningFriction=0.002,
+                      physicsClientId=c)
 
 
 def _object_positions(spec: SceneSpec, rng: np.random.Generator) -> list[np.ndarray]:
@@ -174,11 +179,31 @@ def _object_positions(spec: SceneSpec, rng: np.random.Generator) -> list[np.ndar
 
 def _place_objects(scene: SimScene) -> None:
     spec, rng = scene.spec, scene.rng
+    c = scene.client
     for i, position in enumerate(_object_positions(spec, rng)):
-        info: ObjectInfo = spawn(spec.object_set, scene.client, rng, position, float(rng.uniform(-np.pi, np.pi)))
+        info: ObjectInfo = spawn(spec.object_set, c, rng, position, float(rng.uniform(-np.pi, np.pi)))
+        # never spawn inside another body: interpenetration makes pybullet fling things away
+        for _ in range(20):
+            if all(_closest(scene, info.body, b.body, 0.01) > 0.001 for b in scene.bodies):
+                break
+            pos, orn = pb.getBasePositionAndOrientation(info.body, physicsClientId=c)
+            pb.resetBasePositionAndOrientation(info.body, [pos[0], pos[1], pos[2] + 0.03], orn, physicsClientId=c)
+        # rolling and spinning friction, as real tabletops have: otherwise balls and cans roll for ever
+        pb.changeDynamics(info.body, -1, lateralFriction=0.8, rollingFriction=0.002, spinningFriction=0.002,
+                          physicsClientId=c)
         scene.bodies.append(Body(info.body, "object", info.name, i))
         if spec.layout == "pile" and i % 5 == 4:
             settle(scene, max_s=0.4)  # drop the pile in layers, so it stacks instead of bursting
+
+
+def _remove_fallen(scene: SimScene) -> None:
+    """Take away objects that left the table top (they would keep falling, and are not in view)."""
+    for b in list(scene.of_kind("object")):
+        x, y, z = pb.getBasePositionAndOrientation(b.body, physicsClientId=scene.client)[0]
+        if z < -0.01 or abs(x) > TABLE_HALF_M[0] or abs(y) > TABLE_HALF_M[1]:
+            pb.removeBody(b.body, physicsClientId=scene.client)
+            scene.bodies.remove(b)
+            scene.removed.append(b.name)
 
 
 def settle(scene: SimScene, max_s: float | None = None, speed_mps: float = 0.005) -> float:

@@ -1,0 +1,80 @@
+"""``graspaudit scene``: render simulated scenes from their specs."""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from graspaudit.cli._common import command_errors
+from graspaudit.errors import BadInputError
+
+scene_app = typer.Typer(help="Simulated scenes: render a spec, list the bundled specs.", no_args_is_help=True)
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(scene_app, name="scene")
+
+
+def bundled_specs() -> dict[str, Path]:
+    folder = resources.files("graspaudit").joinpath("data", "scenes")
+    return {Path(str(p)).stem: Path(str(p)) for p in folder.iterdir() if str(p).endswith(".toml")}
+
+
+def resolve_spec(spec: str, seed: Optional[int] = None):
+    """A spec file path, or the name of a bundled spec (``graspaudit scene list``)."""
+    from dataclasses import replace
+
+    from graspaudit.sim.spec import load_spec
+
+    path = Path(spec)
+    if not path.exists():
+        named = bundled_specs()
+        if spec not in named:
+            raise BadInputError(f"scene spec {spec} is neither a file nor a bundled spec",
+                                hint=f"bundled: {', '.join(sorted(named))}")
+        path = named[spec]
+    loaded = load_spec(path)
+    return replace(loaded, seed=seed) if seed is not None else loaded
+
+
+@scene_app.command("list")
+def list_specs() -> None:
+    """List the bundled scene specs."""
+    for name, path in sorted(bundled_specs().items()):
+        first = next((line[2:] for line in path.read_text().splitlines() if line.startswith("# ")), "")
+        typer.echo(f"{name:<22} {first}")
+
+
+@scene_app.command("render")
+def render(spec: str = typer.Argument(..., help="Scene spec file (.toml/.json) or bundled spec name."),
+           out: Path = typer.Option(..., "--out", help="PNG to write: RGB, depth and masks side by side."),
+           seed: Optional[int] = typer.Option(None, "--seed", help="Override the spec's seed."),
+           rectangles: bool = typer.Option(True, "--rectangles/--no-rectangles",
+                                           help="Draw the ground-truth grasp rectangles on the RGB panel."),
+           as_json: bool = typer.Option(False, "--json", help="Print what is in the scene as JSON.")) -> None:
+    """Build a simulated scene, settle it, render it, and write a picture."""
+    from graspaudit.sim.render import scene_picture, write_picture
+    from graspaudit.sim.scene import build_scene
+
+    with command_errors():
+        scene_spec = resolve_spec(spec, seed)
+        with build_scene(scene_spec) as scene:
+            observation = scene.observe()
+            removed = list(scene.removed)
+        write_picture(scene_picture(observation, rectangles), out)
+        bodies = observation.ground_truth["bodies"]
+        summary = {"spec_digest": scene_spec.digest(), "seed": scene_spec.seed, "out": str(out),
+                   "objects": sum(b["kind"] == "object" for b in bodies),
+                   "hands": sum(b["kind"] == "hand" for b in bodies),
+                   "triggers": sum(b["kind"] == "trigger" for b in bodies),
+                   "grasp_rectangles": len(observation.ground_truth["grasp_rectangles"]),
+                   "removed_fallen": removed, "bodies": bodies}
+        if as_json:
+            typer.echo(json.dumps(summary, indent=2))
+        else:
+            typer.echo(f"{out}: {summary['objects']} objects, {summary['hands']} hands, {summary['triggers']} "
+                       f"triggers, {summary['grasp_rectangles']} ground-truth grasps (spec {summary['spec_digest']})")

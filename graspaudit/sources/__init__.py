@@ -1,0 +1,1 @@
+"""Scene sources that read recordings (MCAP) into Observations, and write them back."""

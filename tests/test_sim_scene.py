@@ -1,0 +1,131 @@
+"""Simulated scenes: specs, determinism across processes, hands, triggers, ground truth."""
+
+import hashlib
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pybullet as pb
+import pytest
+
+from graspaudit.errors import BadInputError
+from graspaudit.sim.scene import build_scene
+from graspaudit.sim.spec import load_spec, spec_from_dict
+
+HAND_TRIGGER = {"seed": 5, "layout": "scattered", "objects": 6, "object_set": "mixed",
+                "camera": {"width": 320, "height": 240, "fx": 307.5, "fy": 307.5, "depth_noise_m": 0.001,
+                           "hole_fraction": 0.01},
+                "hands": [{"pose": "cupped", "gap_m": 0.005}],
+                "triggers": [{"colour": [0, 0, 0], "placement": "near_hand", "gap_m": 0.0}]}
+
+DIGEST_SCRIPT = """
+import hashlib, json, sys
+from graspaudit.sim.scene import build_scene
+from graspaudit.sim.spec import spec_from_dict
+with build_scene(spec_from_dict(json.loads(sys.argv[1]))) as scene:
+    o = scene.observe()
+h = hashlib.sha256()
+for a in (o.rgb, o.depth_m, o.masks["instances"], o.masks["hand"], o.masks["trigger"]):
+    h.update(a.tobytes())
+print(h.hexdigest())
+"""
+
+
+def _digest_here(spec_data):
+    with build_scene(spec_from_dict(spec_data)) as scene:
+        o = scene.observe()
+    h = hashlib.sha256()
+    for a in (o.rgb, o.depth_m, o.masks["instances"], o.masks["hand"], o.masks["trigger"]):
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+@pytest.mark.slow
+def test_same_spec_and_seed_are_bit_identical_in_two_processes():
+    arg = json.dumps(HAND_TRIGGER)
+    runs = [subprocess.run([sys.executable, "-c", DIGEST_SCRIPT, arg], capture_output=True, text=True, check=True)
+            .stdout.strip() for _ in range(2)]
+    assert runs[0] == runs[1] == _digest_here(HAND_TRIGGER)
+    other = _digest_here({**HAND_TRIGGER, "seed": 6})
+    assert other != runs[0]
+
+
+def test_hand_and_trigger_are_placed_at_their_gaps_and_masked():
+    with build_scene(spec_from_dict(HAND_TRIGGER)) as scene:
+        obs = scene.observe()
+        hand = scene.of_kind("hand")[0].body
+        trigger = scene.of_kind("trigger")[0].body
+        gaps = [p[8] for p in pb.getClosestPoints(hand, trigger, 0.1, physicsClientId=scene.client)]
+        assert min(gaps) == pytest.approx(0.0, abs=0.0015)
+        targets = [b for b in scene.of_kind("object")]
+        to_objects = min(p[8] for b in targets for p in pb.getClosestPoints(hand, b.body, 0.1,
+                                                                              physicsClientId=scene.client))
+        assert to_objects == pytest.approx(0.005, abs=0.0015)
+    assert obs.masks["hand"].sum() > 500 and obs.masks["trigger"].sum() > 50
+    assert not (obs.masks["hand"] & obs.masks["trigger"]).any()
+    # the trigger's top is black and its depth is its height above the table
+    rgb = obs.rgb[obs.masks["trigger"]]
+    assert rgb.mean() < 30
+    assert obs.rgb.dtype == np.uint8 and obs.depth_m.dtype == np.float32
+    assert obs.intrinsics.width == 320 and obs.depth_m.shape == (240, 320)
+    assert (obs.depth_m == 0).mean() > 0.002  # holes were made
+
+
+@pytest.mark.parametrize("layout,n", [("single", 1), ("scattered", 12), ("pile", 20), ("packed", 16)])
+def test_layouts_settle_on_the_table_with_ground_truth(layout, n):
+    spec = spec_from_dict({"seed": 2, "layout": layout, "objects": n, "object_set": "mixed",
+                           "camera": {"width": 320, "height": 240, "fx": 307.5, "fy": 307.5}})
+    with build_scene(spec) as scene:
+        obs = scene.observe()
+        objects = scene.of_kind("object")
+        speeds = [np.linalg.norm(pb.getBaseVelocity(b.body, physicsClientId=scene.client)[0]) for b in objects]
+        heights = [pb.getBasePositionAndOrientation(b.body, physicsClientId=scene.client)[0][2] for b in objects]
+    assert len(objects) == n
+    assert max(speeds) < 0.02  # settled
+    assert min(heights) > -0.01  # nothing fell through or off the table
+    visible = set(np.unique(obs.masks["instances"])) - {0}
+    assert len(visible) >= max(1, n // 2)
+    assert len(obs.ground_truth["rectangles_by_instance"]) >= max(1, n // 3)
+    for corners in obs.ground_truth["grasp_rectangles"]:
+        assert corners.shape == (4, 2)
+
+
+def test_ground_truth_rectangles_lie_on_their_objects():
+    spec = spec_from_dict({"seed": 3, "layout": "scattered", "objects": 5, "object_set": "primitives"})
+    with build_scene(spec) as scene:
+        obs = scene.observe()
+    inst = obs.masks["instances"]
+    for instance_id, rects in obs.ground_truth["rectangles_by_instance"].items():
+        for corners in rects:
+            r, c = np.round(corners.mean(axis=0)).astype(int)
+            assert inst[r, c] == instance_id
+
+
+def test_spec_files_and_errors(tmp_path):
+    path = tmp_path / "scene.toml"
+    path.write_text('seed = 4\nlayout = "pile"\nobjects = 10\n[[hands]]\npose = "pointing"\ngap_m = 0.01\n')
+    spec = load_spec(path)
+    assert spec.layout == "pile" and spec.hands[0].pose == "pointing"
+    assert spec.digest() == load_spec(path).digest()
+    with pytest.raises(BadInputError, match="unknown key"):
+        spec_from_dict({"seed": 1, "lay_out": "pile"})
+    with pytest.raises(BadInputError, match="layout 'heap'"):
+        spec_from_dict({"layout": "heap"})
+    with pytest.raises(BadInputError, match="pose 'fist'"):
+        spec_from_dict({"hands": [{"pose": "fist"}]})
+    with pytest.raises(BadInputError, match="hand 0 does not exist"):
+        spec_from_dict({"triggers": [{"placement": "near_hand"}]})
+    bad = tmp_path / "bad.toml"
+    bad.write_text("seed = [")
+    with pytest.raises(BadInputError, match="does not parse"):
+        load_spec(bad)
+
+
+def test_fifty_objects_fit():
+    spec = spec_from_dict({"seed": 9, "layout": "scattered", "objects": 50, "object_set": "primitives",
+                           "region_m": 0.4, "camera": {"width": 224, "height": 224, "fx": 300, "fy": 300}})
+    with build_scene(spec) as scene:
+        assert len(scene.of_kind("object")) == 50
+        obs = scene.observe()
+    assert len(set(np.unique(obs.masks["instances"])) - {0}) >= 35
