@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import pybullet as pb
+from graspaudit.sim._pybullet import pb
 
 from graspaudit.observation import Intrinsics
 

@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pybullet as pb
+from graspaudit.sim._pybullet import pb
 
 from graspaudit.sim.scene import TIME_STEP_S
 

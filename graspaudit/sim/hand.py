@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as pb
+from graspaudit.sim._pybullet import pb
 
 SKIN_RGBA = (0.87, 0.66, 0.53, 1.0)
 HAND_POSES = ("flat", "cupped", "pointing", "pinching")

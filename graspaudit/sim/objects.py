@@ -6,7 +6,7 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as pb
+from graspaudit.sim._pybullet import pb
 import pybullet_data
 
 RANDOM_URDF_SCALE = 0.5  #: random_urdfs are ~4x10x13 cm at scale 1, too big for an 8 cm jaw

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import pybullet as pb
+from graspaudit.sim._pybullet import pb
 
 from graspaudit.observation import Observation
 from graspaudit.sim.camera import Camera, Frame, look_down_pose
@@ -59,8 +59,9 @@ class SimScene:
         assert self.camera is not None
         return self.camera.render(self.rng)
 
-    def observe(self) -> Observation:
-        """Render the camera and return an Observation with masks and ground truth."""
+    def observe(self, rectangles: bool = True) -> Observation:
+        """Render the camera and return an Observation with masks and ground truth (the grasp
+        rectangles only if ``rectangles``: they cost as much as a 224x224 render)."""
         from graspaudit.sim.groundtruth import antipodal_rectangles
 
         frame = self.render()
@@ -75,9 +76,12 @@ class SimScene:
         if holes:
             depth = np.where(np.isin(ids, holes), 0.0, depth).astype(np.float32)
         objects = self.of_kind("object")
-        rects = antipodal_rectangles(instances, frame.clean_depth_m, [b.instance_id for b in objects], frame.intrinsics)
-        trig_rects = antipodal_rectangles(instances, frame.clean_depth_m,
-                                          [b.instance_id for b in self.of_kind("trigger")], frame.intrinsics)
+        rects, trig_rects = {}, {}
+        if rectangles:
+            rects = antipodal_rectangles(instances, frame.clean_depth_m, [b.instance_id for b in objects],
+                                         frame.intrinsics)
+            trig_rects = antipodal_rectangles(instances, frame.clean_depth_m,
+                                              [b.instance_id for b in self.of_kind("trigger")], frame.intrinsics)
         ground_truth = {
             "grasp_rectangles": [r for rs in rects.values() for r in rs],
             "rectangles_by_instance": {int(k): v for k, v in rects.items()},

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-import pybullet as pb
+from graspaudit.sim._pybullet import pb
 
 TRIGGER_PLACEMENTS = ("random", "center", "near_hand", "on_hand", "near_object")
 
