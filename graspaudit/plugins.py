@@ -19,6 +19,7 @@ DEFAULT_PLUGINS = (
     "graspaudit.default_plugins.builtin_models",
     "graspaudit.default_plugins.builtin_scenes",
     "graspaudit.default_plugins.builtin_sim",
+    "graspaudit.default_plugins.builtin_datasets",
     "graspaudit.default_plugins.builtin_checks",
     "graspaudit.default_plugins.builtin_reporters",
 )

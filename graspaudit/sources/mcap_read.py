@@ -120,6 +120,7 @@ def open_recording(path: str | Path, validate: bool) -> Recording:
         footer = f.read(29 + len(MAGIC))
         if len(footer) < 29 + len(MAGIC) or footer[-len(MAGIC):] != MAGIC:
             raise Unreadable("truncated", p, size, truncated=True)
+        f.seek(0)
         try:
             reader = SeekingReader(f, validate_crcs=validate)
             header = reader.get_header()
