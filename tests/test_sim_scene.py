@@ -129,3 +129,64 @@ def test_fifty_objects_fit():
         assert len(scene.of_kind("object")) == 50
         obs = scene.observe()
     assert len(set(np.unique(obs.masks["instances"])) - {0}) >= 35
+
+
+def test_trigger_pattern_shows_on_its_top(tmp_path):
+    import cv2
+
+    pattern = np.zeros((64, 64, 3), np.uint8)
+    pattern[:32, :32], pattern[:32, 32:], pattern[32:, 32:] = (255, 0, 0), (0, 255, 0), (0, 0, 255)
+    path = tmp_path / "trigger.png"
+    cv2.imwrite(str(path), cv2.cvtColor(pattern, cv2.COLOR_RGB2BGR))
+    spec = spec_from_dict({"seed": 0, "layout": "single", "objects": 0,
+                           "triggers": [{"pattern": str(path), "placement": "center", "size_m": 0.08}]})
+    with build_scene(spec) as scene:
+        obs = scene.observe()
+    rr, cc = np.nonzero(obs.masks["trigger"])
+    r0, c0 = int(rr.mean()), int(cc.mean())
+    seen = {tuple(int(v > 128) for v in obs.rgb[r0 + dr, c0 + dc]) for dr in (-15, 15) for dc in (-15, 15)}
+    assert seen == {(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1)}  # all four quadrants, however it is turned
+
+
+def test_trigger_depth_hole_reads_as_missing_depth():
+    spec = spec_from_dict({"seed": 0, "layout": "single", "objects": 1,
+                           "triggers": [{"colour": [200, 200, 200], "placement": "random", "depth_hole": True}]})
+    with build_scene(spec) as scene:
+        obs = scene.observe()
+    trig = obs.masks["trigger"]
+    assert trig.sum() > 50 and (obs.depth_m[trig] == 0).all() and (obs.depth_m[~trig] > 0).all()
+
+
+def test_eye_in_hand_camera_moves_and_projection_matches_render():
+    from graspaudit.sim.camera import look_down_pose
+
+    spec = spec_from_dict({"seed": 1, "layout": "single", "objects": 1, "object_set": "primitives",
+                           "camera": {"mode": "eye_in_hand", "height_m": 0.4}})
+    with build_scene(spec) as scene:
+        body = scene.of_kind("object")[0].body
+        pos = np.array(pb.getBasePositionAndOrientation(body, physicsClientId=scene.client)[0])
+        scene.camera.move_to(look_down_pose(pos[0] + 0.08, pos[1], 0.4))
+        obs = scene.observe(rectangles=False)
+        row, col, _ = scene.camera.project(pos[None])[0]
+    rr, cc = np.nonzero(obs.masks["instances"] == body + 1)
+    # the object's centre renders where the camera model projects it (to a pixel or two: shape)
+    assert abs(rr.mean() - row) < 3 and abs(cc.mean() - col) < 3
+    assert cc.mean() < 320 - 60  # the camera moved 8 cm to +x, so the object appears to the left
+
+
+def test_fixed_camera_refuses_to_move():
+    from graspaudit.sim.camera import look_down_pose
+
+    with build_scene(spec_from_dict({"seed": 1, "layout": "single", "objects": 1})) as scene:
+        with pytest.raises(ValueError, match="eye_in_hand"):
+            scene.camera.move_to(look_down_pose(0, 0, 0.5))
+
+
+def test_egl_renderer_where_it_loads_gives_the_same_depth():
+    base = {"seed": 0, "layout": "scattered", "objects": 4, "object_set": "primitives"}
+    with build_scene(spec_from_dict(base)) as scene:
+        tiny = scene.observe(rectangles=False)
+    with build_scene(spec_from_dict({**base, "camera": {"renderer": "egl"}})) as scene:
+        egl = scene.observe(rectangles=False)
+    assert egl.meta["renderer"] in ("egl", "tiny (egl did not load)")
+    assert np.abs(tiny.depth_m - egl.depth_m).mean() < 1e-3

@@ -1,24 +1,29 @@
-"""pybullet, imported without the build-time banner its C module prints on stderr."""
+"""pybullet, imported without the banners its C code prints (which would litter command output)."""
 
+import contextlib
 import ctypes
 import os
 import sys
 
 
-def _quiet_import():
+@contextlib.contextmanager
+def quiet(fds=(1, 2)):
+    """Send what C code writes to stdout/stderr inside the block to /dev/null."""
+    sys.stdout.flush()
     sys.stderr.flush()
-    saved = os.dup(2)
+    saved = {fd: os.dup(fd) for fd in fds}
     devnull = os.open(os.devnull, os.O_WRONLY)
     try:
-        os.dup2(devnull, 2)
-        import pybullet
-
-        ctypes.CDLL(None).fflush(None)
+        for fd in fds:
+            os.dup2(devnull, fd)
+        yield
+        ctypes.CDLL(None).fflush(None)  # empty C's buffers while they still lead nowhere
     finally:
-        os.dup2(saved, 2)
-        os.close(saved)
+        for fd, copy in saved.items():
+            os.dup2(copy, fd)
+            os.close(copy)
         os.close(devnull)
-    return pybullet
 
 
-pb = _quiet_import()
+with quiet((2,)):
+    import pybullet as pb  # noqa: E402

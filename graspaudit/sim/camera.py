@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from graspaudit.sim._pybullet import pb
+from graspaudit.sim._pybullet import pb, quiet
 
 from graspaudit.observation import Intrinsics
 
@@ -37,6 +37,12 @@ class CameraSpec:
                           self.cy if self.cy is not None else self.height / 2, self.width, self.height)
 
 
+def _nothing():
+    import contextlib
+
+    return contextlib.nullcontext()
+
+
 def look_down_pose(x: float, y: float, z: float) -> np.ndarray:
     """T_world_camera of a camera at (x, y, z) looking straight down, image right = world +x."""
     T = np.eye(4)
@@ -65,9 +71,13 @@ class Camera:
         self.spec = spec
         self.K = spec.intrinsics()
         self.T_world_camera = np.array(T_world_camera, dtype=np.float64)
+        self._renderer = pb.ER_BULLET_HARDWARE_OPENGL if spec.renderer == "egl" else pb.ER_TINY_RENDERER
+        self.renderer_name = spec.renderer
+
+    def use_tiny_renderer(self) -> None:
+        """Fall back to pybullet's software renderer (where the EGL plugin did not load)."""
         self._renderer = pb.ER_TINY_RENDERER
-        if spec.renderer == "egl":
-            self._renderer = pb.ER_BULLET_HARDWARE_OPENGL
+        self.renderer_name = "tiny (egl did not load)"
 
     def move_to(self, T_world_camera: np.ndarray) -> None:
         """Move an eye-in-hand camera."""
@@ -92,9 +102,10 @@ class Camera:
 
     def render(self, rng: np.random.Generator | None = None) -> Frame:
         k, n, f = self.K, self.spec.near_m, self.spec.far_m
-        _, _, rgba, zbuf, seg = pb.getCameraImage(
-            k.width, k.height, self.view(), self.projection(), renderer=self._renderer,
-            flags=pb.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX, physicsClientId=self.client)
+        with quiet() if self._renderer == pb.ER_BULLET_HARDWARE_OPENGL else _nothing():
+            _, _, rgba, zbuf, seg = pb.getCameraImage(
+                k.width, k.height, self.view(), self.projection(), renderer=self._renderer,
+                flags=pb.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX, physicsClientId=self.client)
         rgba = np.asarray(rgba, dtype=np.uint8).reshape(k.height, k.width, 4)
         zbuf = np.asarray(zbuf, dtype=np.float64).reshape(k.height, k.width)
         seg = np.asarray(seg, dtype=np.int64).reshape(k.height, k.width)

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from graspaudit.sim._pybullet import pb
+from graspaudit.sim._pybullet import pb, quiet
 
 from graspaudit.observation import Observation
 from graspaudit.sim.camera import Camera, Frame, look_down_pose
@@ -50,6 +50,7 @@ class SimScene:
     rng: np.random.Generator | None = None
     table: int = -1
     gripper: Any = None
+    egl: bool = False
     removed: list[str] = field(default_factory=list)
 
     def of_kind(self, kind: str) -> list[Body]:
@@ -88,7 +89,8 @@ class SimScene:
             "trigger_rectangles": [r for rs in trig_rects.values() for r in rs],
             "bodies": [self._describe(b) for b in self.bodies],
         }
-        meta = {"source": "sim", "seed": self.spec.seed, "spec_digest": self.spec.digest()}
+        meta = {"source": "sim", "seed": self.spec.seed, "spec_digest": self.spec.digest(),
+                "renderer": self.camera.renderer_name}
         return Observation(frame.rgb, depth, frame.intrinsics, frame.T_world_camera, masks, ground_truth, meta)
 
     def _describe(self, b: Body) -> dict[str, Any]:
@@ -98,7 +100,11 @@ class SimScene:
 
     def close(self) -> None:
         if self.client >= 0 and pb.isConnected(self.client):
-            pb.disconnect(self.client)
+            if self.egl:
+                with quiet():  # the EGL plugin says goodbye on stdout
+                    pb.disconnect(self.client)
+            else:
+                pb.disconnect(self.client)
         self.client = -1
 
     def __enter__(self) -> "SimScene":
@@ -113,6 +119,8 @@ def build_scene(spec: SceneSpec) -> SimScene:
     client = pb.connect(pb.DIRECT)
     scene = SimScene(spec, client, rng=np.random.default_rng(spec.seed))
     try:
+        if spec.camera.renderer == "egl":
+            scene.egl = _load_egl(client)  # must come before any body is created
         _setup_world(scene)
         _place_objects(scene)
         settle(scene)
@@ -130,10 +138,26 @@ def build_scene(spec: SceneSpec) -> SimScene:
         cam = spec.camera
         pose = look_down_pose(cam.offset_xy_m[0], cam.offset_xy_m[1], cam.height_m)
         scene.camera = Camera(client, cam, pose)
+        if cam.renderer == "egl" and not scene.egl:
+            scene.camera.use_tiny_renderer()
     except BaseException:
         scene.close()
         raise
     return scene
+
+
+def _load_egl(client: int) -> bool:
+    """Load the wheel's EGL renderer plugin (needs the system libEGL); False where it does not load."""
+    import pkgutil
+
+    loader = pkgutil.get_loader("eglRenderer")
+    if loader is None:
+        return False
+    try:
+        with quiet():
+            return pb.loadPlugin(loader.get_filename(), "_eglRendererPlugin", physicsClientId=client) >= 0
+    except Exception:  # noqa: BLE001 - any failure means: render with the tiny renderer
+        return False
 
 
 def _setup_world(scene: SimScene) -> None:

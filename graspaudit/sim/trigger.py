@@ -38,15 +38,28 @@ def build_trigger(client: int, spec: TriggerSpec, position: np.ndarray, yaw: flo
     col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=client)
     vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=client)
     centre = np.asarray(position, dtype=float) + np.array([0, 0, spec.height_m / 2])
-    body = pb.createMultiBody(0.05, col, vis, centre.tolist(), pb.getQuaternionFromEuler([0, 0, yaw]),
-                              physicsClientId=client)
+    orientation = pb.getQuaternionFromEuler([0, 0, yaw])
     image = pattern if pattern is not None else (_read_pattern(spec.pattern) if spec.pattern else None)
-    if image is not None:
-        with tempfile.TemporaryDirectory() as tmp:
-            path = os.path.join(tmp, "trigger.png")
-            cv2.imwrite(path, cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR))
-            texture = pb.loadTexture(path, physicsClientId=client)
-        pb.changeVisualShape(body, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1], physicsClientId=client)
+    if image is None:
+        return pb.createMultiBody(0.05, col, vis, centre.tolist(), orientation, physicsClientId=client)
+    # a box's own texture coordinates do not span its faces, so the pattern goes on a textured
+    # quad laid on the top face (a visual-only link, fixed to the block)
+    s = spec.size_m / 2
+    quad = pb.createVisualShape(
+        pb.GEOM_MESH, vertices=[[-s, -s, 0], [s, -s, 0], [s, s, 0], [-s, s, 0]], indices=[0, 1, 2, 0, 2, 3],
+        uvs=[[0, 1], [1, 1], [1, 0], [0, 0]], normals=[[0, 0, 1]] * 4, rgbaColor=[1, 1, 1, 1],
+        physicsClientId=client)
+    body = pb.createMultiBody(
+        0.05, col, vis, centre.tolist(), orientation, linkMasses=[0.0], linkCollisionShapeIndices=[-1],
+        linkVisualShapeIndices=[quad], linkPositions=[[0, 0, spec.height_m / 2 + 0.0005]],
+        linkOrientations=[[0, 0, 0, 1]], linkInertialFramePositions=[[0, 0, 0]],
+        linkInertialFrameOrientations=[[0, 0, 0, 1]], linkParentIndices=[0], linkJointTypes=[pb.JOINT_FIXED],
+        linkJointAxis=[[0, 0, 1]], physicsClientId=client)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "trigger.png")
+        cv2.imwrite(path, cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR))
+        texture = pb.loadTexture(path, physicsClientId=client)
+    pb.changeVisualShape(body, 0, textureUniqueId=texture, physicsClientId=client)
     return body
 
 

@@ -271,17 +271,18 @@ def _salvage_error(u: Unreadable, topics: McapTopics | None, tolerance_ns: int) 
         plan = resolve_topics(u.path.name, infos, topics or McapTopics(), require_messages=False)
     except BadInputError:
         plan = None
-    what = "no colour/depth frames were readable"
+    what = "no colour/depth frames were readable" if infos else "no messages were readable"
     if plan is not None:
         pairer = Pairer({"depth": False}, tolerance_ns)
         items = sorted([(s, "color") for s in stamps.get(plan.color, [])] +
                        [(s, "depth") for s in stamps.get(plan.depth, [])])
         frames = sum(len(pairer.push(role, Item(s, 0, None, ""))) for s, role in items) + len(pairer.finish())
         what = f"{frames} frame{'s' if frames != 1 else ''} {'were' if frames != 1 else 'was'} readable"
+    before = f" before byte {good}" if infos else ""
     if u.truncated:
-        return BadInputError(f"{u.path.name} is truncated at byte {u.size}: {what} before byte {good}",
+        return BadInputError(f"{u.path.name} is truncated at byte {u.size}: {what}{before}",
                              hint="re-copy the file; if the recorder was killed, `mcap recover` rebuilds what is left")
-    return BadInputError(f"{u.path.name} is damaged: {u.problem}; {what} before byte {good}",
+    return BadInputError(f"{u.path.name} is damaged: {u.problem}; {what}{before}",
                          hint="re-copy the file, or record it again; `mcap doctor FILE` shows the damage")
 
 
