@@ -20,6 +20,7 @@ DEFAULT_PLUGINS = (
     "graspaudit.default_plugins.builtin_scenes",
     "graspaudit.default_plugins.builtin_sim",
     "graspaudit.default_plugins.builtin_datasets",
+    "graspaudit.default_plugins.builtin_mcap",
     "graspaudit.default_plugins.builtin_checks",
     "graspaudit.default_plugins.builtin_reporters",
 )

@@ -333,7 +333,7 @@ class McapFrames(Iterator[Observation]):
         decoders = Decoders()
         pairer = Pairer({r: r == "camera_info" for r in roles.values() if r != "color"}, self.tolerance_ns)
         with open(rec.path, "rb") as f:
-            messages = NonSeekingReader(f, validate_crcs=self.validate).iter_messages(
+            messages = NonSeekingReader(f, validate_crcs=self.validate, record_size_limit=rec.size).iter_messages(
                 topics=list(roles), log_time_order=False)
             last_good = len(MAGIC)
             while True:
@@ -350,7 +350,12 @@ class McapFrames(Iterator[Observation]):
                 seen[topic] += 1
                 label = f"{_WORDS.get(role) or repr(role[5:]) + ' mask'} {seen[topic]} on {topic}"
                 decoded = decoders.decode(schema, channel, message.data, f"{name}: {label}")
-                item = _normalise(role, plan.schemas[topic], decoded, message.log_time, f"{name}: {label}")
+                try:
+                    item = _normalise(role, plan.schemas[topic], decoded, message.log_time, f"{name}: {label}")
+                except (AttributeError, TypeError, ValueError, KeyError, OverflowError) as exc:
+                    # the file's own schema decides the decoded fields: a damaged or non-standard one lacks ours
+                    raise BadInputError(f"{name}: {label} lacks the fields of {plan.schemas[topic]} ({exc})",
+                                        hint="its schema is damaged or not the standard one; re-copy the file") from None
                 item.where = label
                 for pair in pairer.push(role, item):
                     self.stats["frames"] += 1

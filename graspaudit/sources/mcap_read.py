@@ -7,6 +7,8 @@ can count the frames still readable) or, for what is not an MCAP at all, ``BadIn
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import struct
 import zlib
@@ -53,7 +55,11 @@ class Unreadable(Exception):
 
 @dataclass
 class Recording:
-    """What the file's structure says, before any message is read."""
+    """What the file's structure says, before any message is read.
+
+    Records are read with a size limit of the file's size: a damaged length field then fails
+    at once instead of asking for gigabytes.
+    """
 
     path: Path
     name: str
@@ -86,8 +92,12 @@ def _locate(path: str | Path) -> Path:
 def _check_magic(path: Path, size: int) -> None:
     if size == 0:
         raise BadInputError(f"{path.name} is empty (0 bytes), not an MCAP recording", hint=RECOPY)
-    with open(path, "rb") as f:
-        head = f.read(64)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(64)
+    except OSError as exc:
+        raise BadInputError(f"{path.name} cannot be read ({exc.strerror or exc})",
+                            hint="check the file's permissions") from None
     if head.startswith(MAGIC) or MAGIC.startswith(head):
         if size < 2 * len(MAGIC) + 9:
             raise BadInputError(f"{path.name} is truncated: it is {size} bytes, not even a complete MCAP "
@@ -122,7 +132,7 @@ def open_recording(path: str | Path, validate: bool) -> Recording:
             raise Unreadable("truncated", p, size, truncated=True)
         f.seek(0)
         try:
-            reader = SeekingReader(f, validate_crcs=validate)
+            reader = SeekingReader(f, validate_crcs=validate, record_size_limit=size)
             header = reader.get_header()
             summary = reader.get_summary()
         except Exception as exc:  # noqa: BLE001 - a damaged file can raise anything from the parser
@@ -156,8 +166,8 @@ def _scan(p: Path, size: int, library: str, profile: str, validate: bool) -> Rec
     first = last = None
     with open(p, "rb") as f:
         try:
-            for schema, channel, message in NonSeekingReader(f, validate_crcs=validate).iter_messages(
-                    log_time_order=False):
+            reader = NonSeekingReader(f, validate_crcs=validate, record_size_limit=size)
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
                 counts[channel.topic] += 1
                 infos.setdefault(channel.topic, TopicInfo(rm.schema_key(schema.name) if schema else "",
                                                           channel.message_encoding, 0))
@@ -199,7 +209,8 @@ class Decoders:
                 if self._ros is None:
                     from mcap_ros2.decoder import DecoderFactory
                     self._ros = DecoderFactory()
-                fn = self._ros.decoder_for(encoding, schema)
+                with contextlib.redirect_stderr(io.StringIO()):  # its parser prints "Error with: ..." itself
+                    fn = self._ros.decoder_for(encoding, schema)
             elif encoding == "protobuf" and schema is not None:
                 if self._protobuf is None:
                     try:
@@ -262,7 +273,8 @@ def readable_stamps(p: Path) -> tuple[dict[str, TopicInfo], dict[str, list[int]]
     good = len(MAGIC)
     with open(p, "rb") as f:
         try:
-            for schema, channel, message in NonSeekingReader(f, validate_crcs=True).iter_messages(
+            reader = NonSeekingReader(f, validate_crcs=True, record_size_limit=p.stat().st_size)
+            for schema, channel, message in reader.iter_messages(
                     log_time_order=False):
                 name = rm.schema_key(schema.name) if schema else ""
                 infos.setdefault(channel.topic, TopicInfo(name, channel.message_encoding, None))

@@ -37,7 +37,8 @@ def write_mcap(observations: Iterable[Observation], path: str | Path, topics: Mc
         raise BadInputError(f"depth encoding {depth_encoding!r} is not one graspaudit writes",
                             hint=f"use one of {', '.join(DEPTH_ENCODINGS)}")
     if compression not in COMPRESSIONS:
-        raise BadInputError(f"compression {compression!r} is not one MCAP has", hint=f"use one of {', '.join(COMPRESSIONS)}")
+        raise BadInputError(f"compression {compression!r} is not one MCAP has",
+                            hint=f"use one of {', '.join(COMPRESSIONS)}")
     if not (isinstance(fps, (int, float)) and 0 < fps < float("inf")):
         raise BadInputError(f"fps {fps!r} is not a positive number", hint="pass frames per second, e.g. 30")
     names = {"color": topics.color or rm.REALSENSE_4X.color, "depth": topics.depth or rm.REALSENSE_4X.depth,
