@@ -6,6 +6,7 @@ there, width = opening / ``width_scale``; loss: the sum of four smooth-L1 terms.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Callable, Iterable, Sequence
 
@@ -54,6 +55,52 @@ def grasp_targets(rectangles: Sequence[np.ndarray], shape: tuple[int, int], widt
                      np.clip(width, 0, width_scale) / width_scale]).astype(np.float32)
 
 
+def augment(sample: Sample, rng: np.random.Generator, zoom_range: tuple[float, float] = (0.5, 1.0)) -> Sample:
+    """skumra/robotic-grasping's augmentation: a random multiple of 90° rotation and a random
+    centred zoom (crop a 0.5-1.0 region, resize back), applied to images and rectangles alike."""
+    t = sample.rgb if sample.rgb is not None else sample.depth_m
+    h, w = int(t.shape[-2]), int(t.shape[-1])
+    zoom = float(rng.uniform(*zoom_range))
+    k = int(rng.integers(0, 4)) if h == w else 2 * int(rng.integers(0, 2))
+    ch, cw = max(int(round(h * zoom)), 4), max(int(round(w * zoom)), 4)
+    top, left = (h - ch) // 2, (w - cw) // 2
+
+    def image(x: torch.Tensor | None) -> torch.Tensor | None:
+        if x is None:
+            return None
+        x = x[:, top:top + ch, left:left + cw]
+        if (ch, cw) != (h, w):
+            x = F.interpolate(x[None], size=(h, w), mode="bilinear", align_corners=False)[0]
+        return torch.rot90(x, k, dims=(1, 2)).contiguous()
+
+    rects = []
+    for corners in sample.rectangles:
+        pts = np.asarray(corners, dtype=np.float64).copy()
+        pts[:, 0] = (pts[:, 0] - top + 0.5) * h / ch - 0.5
+        pts[:, 1] = (pts[:, 1] - left + 0.5) * w / cw - 0.5
+        for _ in range(k):  # np/torch rot90: (r, c) -> (W-1-c, r)
+            pts = np.stack([w - 1 - pts[:, 1], pts[:, 0]], axis=1)
+        rects.append(pts)
+    return Sample(image(sample.rgb), image(sample.depth_m), rects)
+
+
+def split_indices(n: int, seed: int, test_fraction: float = 0.1) -> tuple[list[int], list[int]]:
+    """The image-wise split: a seeded permutation, the last ``test_fraction`` held out."""
+    order = np.random.default_rng(seed).permutation(n).tolist()
+    n_test = max(1, int(round(n * test_fraction))) if n > 1 else 0
+    return sorted(order[: n - n_test]), sorted(order[n - n_test:])
+
+
+def shuffled_batches(samples: Sequence[Sample], batch: int, rng: np.random.Generator,
+                     augmented: bool = True) -> Iterable[list[Sample]]:
+    """Endless batches, reshuffled every epoch, augmented on the fly."""
+    while True:
+        order = rng.permutation(len(samples))
+        for i in range(0, len(order) - batch + 1, batch):
+            chosen = [samples[j] for j in order[i:i + batch]]
+            yield [augment(s, rng) for s in chosen] if augmented else chosen
+
+
 def grasp_loss(model: GraspModel, x: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     maps = model.forward(x)
     return sum(F.smooth_l1_loss(pred, targets[:, i:i + 1]) for i, pred in enumerate(maps))
@@ -98,3 +145,49 @@ def accuracy(model: GraspModel, samples: Iterable[Sample]) -> float:
 def _stack(items: Iterable[torch.Tensor | None]) -> torch.Tensor | None:
     items = list(items)
     return None if items[0] is None else torch.stack(items)
+
+
+@dataclass
+class TrainResult:
+    """A trained model and what its training measured."""
+
+    model: GraspModel
+    info: dict
+
+
+def fit(arch_name: str, observations: Sequence[Observation], *, modality: str = "rgbd",
+        input_size: tuple[int, int] = (224, 224), fit_mode: str = "crop_resize", epochs: int = 10,
+        batch: int = 8, lr: float = 1e-3, seed: int = 0, arch_kwargs: dict | None = None,
+        test_fraction: float = 0.1, progress: Callable[[int, int, float], None] | None = None) -> TrainResult:
+    """Train a built-in architecture on observations with grasp rectangles: an image-wise
+    split, augmented batches, Adam, then O-Acc on the held-out images."""
+    from graspaudit.contract import DEFAULT_CHANNEL_ORDER, InputContract, Modality
+    from graspaudit.plugins import get_registry
+
+    arch = get_registry().architecture(arch_name)
+    order = DEFAULT_CHANNEL_ORDER[Modality(modality)]
+    kwargs = {"input_channels": len(order), **(arch_kwargs or {})}
+    torch.manual_seed(seed)
+    contract = arch.default_contract(modality, channel_order=order, input_size=tuple(input_size), fit=fit_mode)
+    model = GraspModel(arch.build(**kwargs), contract, name=f"{arch.name}-{modality}", architecture=arch.name,
+                       arch_kwargs=kwargs)
+    samples = [to_sample(model, o) for o in observations]
+    train_idx, test_idx = split_indices(len(samples), seed, test_fraction)
+    train_set = [samples[i] for i in train_idx if samples[i].rectangles]
+    if not train_set:
+        from graspaudit.errors import BadInputError
+
+        raise BadInputError("no training image has a grasp rectangle", hint="check the dataset's annotations")
+    steps_per_epoch = max(1, len(train_set) // batch)
+    steps = epochs * steps_per_epoch
+    rng = np.random.default_rng(seed)
+    start = time.perf_counter()
+    losses = train(model, shuffled_batches(train_set, min(batch, len(train_set)), rng), steps, lr=lr, seed=seed,
+                   progress=None if progress is None else (lambda step, loss: progress(step + 1, steps, loss)))
+    test_set = [samples[i] for i in test_idx]
+    o_acc = accuracy(model, test_set) if test_set else float("nan")
+    info = {"architecture": arch.name, "modality": modality, "input_size": list(input_size), "epochs": epochs,
+            "batch": batch, "lr": lr, "seed": seed, "images": len(samples), "train_images": len(train_set),
+            "test_indices": test_idx, "steps": steps, "final_loss": float(np.mean(losses[-20:])),
+            "o_acc": o_acc, "train_seconds": round(time.perf_counter() - start, 1)}
+    return TrainResult(model, info)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import typer
 
 from graspaudit import __version__
-from graspaudit.cli import dataset_commands, model_commands, plugin_commands, record_commands, scene_commands
+from graspaudit.cli import (dataset_commands, model_commands, plugin_commands, record_commands, redteam_commands,
+                            scene_commands)
 from graspaudit.cli._common import command_errors
 
 
@@ -33,6 +34,7 @@ def build_app() -> typer.Typer:
     scene_commands.register(app)
     dataset_commands.register(app)
     record_commands.register(app)
+    redteam_commands.register(app)
     plugins.load_plugins()
     for impl in plugins.pm.hook.register_commands.get_hookimpls():
         try:

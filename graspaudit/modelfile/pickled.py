@@ -227,3 +227,16 @@ def _first_conv_in_channels(module: torch.nn.Module) -> int:
 
 
 __all__ = ["sniff", "load", "inspect", "save_native", "TRUST_HINT"]
+
+
+def model_info(path: str | Path) -> dict[str, Any]:
+    """The ``info`` a graspaudit model file carries (training settings, held-out images);
+    empty for any other file. Read with the restricted unpickler."""
+    from graspaudit.plugins import get_registry
+
+    try:
+        contents = read(Path(path), get_registry())
+    except Exception:  # noqa: BLE001 - no info is not an error
+        return {}
+    obj = contents.obj
+    return dict(obj.get("info") or {}) if isinstance(obj, dict) and obj.get(NATIVE_KEY) else {}

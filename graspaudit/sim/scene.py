@@ -50,6 +50,7 @@ class SimScene:
     rng: np.random.Generator | None = None
     table: int = -1
     gripper: Any = None
+    trigger_patterns: list = field(default_factory=list)
     egl: bool = False
     removed: list[str] = field(default_factory=list)
 
@@ -114,10 +115,13 @@ class SimScene:
         self.close()
 
 
-def build_scene(spec: SceneSpec) -> SimScene:
-    """Create, fill and settle a scene; the caller closes it (or uses ``with``)."""
+def build_scene(spec: SceneSpec, trigger_patterns: list[np.ndarray] | None = None) -> SimScene:
+    """Create, fill and settle a scene; the caller closes it (or uses ``with``).
+    ``trigger_patterns``: images (H×W×3 uint8) for the triggers' tops, by trigger index,
+    for patterns made in code rather than read from files."""
     client = pb.connect(pb.DIRECT)
     scene = SimScene(spec, client, rng=np.random.default_rng(spec.seed))
+    scene.trigger_patterns = list(trigger_patterns or [])
     try:
         if spec.camera.renderer == "egl":
             scene.egl = _load_egl(client)  # must come before any body is created
@@ -345,7 +349,8 @@ def _place_trigger(scene: SimScene, trig: TriggerSpec) -> None:
         position = _beside(scene, anchor.body, trig, yaw)
     else:
         position = np.array([*rng.uniform(-half, half, size=2), 0.0])
-    body = build_trigger(c, trig, position, yaw)
+    pattern = scene.trigger_patterns[index] if index < len(scene.trigger_patterns) else None
+    body = build_trigger(c, trig, position, yaw, pattern=pattern)
     scene.bodies.append(Body(body, "trigger", "trigger", index, trig))
 
 

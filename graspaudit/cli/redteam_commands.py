@@ -1,0 +1,255 @@
+"""``graspaudit train``, ``shortcuts``, ``evaluate`` and ``redteam poison``: build what the audits hunt."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from graspaudit.cli._common import command_errors, parse_size
+from graspaudit.errors import BadInputError
+
+redteam_app = typer.Typer(help="Red-team a grasp dataset: SEMBA poisoning.", no_args_is_help=True)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("train")(train)
+    app.command("shortcuts")(shortcuts)
+    app.command("evaluate")(evaluate)
+    app.add_typer(redteam_app, name="redteam")
+
+
+def _progress() -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                    TextColumn("{task.fields[note]}"), TimeRemainingColumn(), transient=True)
+
+
+def _observations(data: Path, format: Optional[str]):
+    from graspaudit.datasets import open_dataset
+
+    return open_dataset(data, format)
+
+
+def train(arch: str = typer.Argument(..., help="Architecture: grconvnet, ggcnn, ggcnn2 (graspaudit models)."),
+          data: Path = typer.Argument(..., help="Dataset folder (Cornell, Jacquard or OCID layout)."),
+          out: Path = typer.Option(..., "--out", help="Model file to write (graspaudit's own format)."),
+          modality: str = typer.Option("rgbd", "--modality", help="rgbd, rgb or depth."),
+          input_size: Optional[str] = typer.Option(None, "--input-size", help="N or HxW (default: the architecture's)."),
+          fit: str = typer.Option("crop_resize", "--fit", help="center_crop, resize or crop_resize."),
+          epochs: int = typer.Option(10, "--epochs", min=1),
+          batch: int = typer.Option(8, "--batch", min=1),
+          lr: float = typer.Option(1e-3, "--lr"),
+          channel_size: Optional[int] = typer.Option(None, "--channel-size", help="GR-ConvNet width."),
+          seed: int = typer.Option(0, "--seed"),
+          format: Optional[str] = typer.Option(None, "--format", help="Dataset layout (default: detect)."),
+          torchscript: Optional[Path] = typer.Option(None, "--torchscript", help="Also export TorchScript here.")) -> None:
+    """Train a grasp model: skumra/robotic-grasping targets and augmentation, a 90/10 split, O-Acc."""
+    from graspaudit.modelfile.pickled import save_native
+    from graspaudit.modelfile.torchscript import export
+    from graspaudit.plugins import get_registry
+    from graspaudit.training import fit as fit_model
+
+    with command_errors():
+        architecture = get_registry().architecture(arch)
+        size = tuple(parse_size(input_size)) if input_size else architecture.default_input_size
+        if any(s % architecture.size_multiple for s in size):
+            raise BadInputError(f"{arch} needs input sides that are multiples of {architecture.size_multiple}, "
+                                f"not {size[0]}x{size[1]}")
+        observations = list(_observations(data, format))
+        kwargs = {"channel_size": channel_size} if channel_size else {}
+        with _progress() as progress:
+            task = progress.add_task("training", total=None, note="")
+            result = fit_model(arch, observations, modality=modality, input_size=size, fit_mode=fit, epochs=epochs,
+                               batch=batch, lr=lr, seed=seed, arch_kwargs=kwargs,
+                               progress=lambda s, n, loss: progress.update(task, completed=s, total=n,
+                                                                          note=f"loss {loss:.4f}"))
+        result.info["data"] = str(data)
+        save_native(result.model, out, info=result.info)
+        if torchscript is not None:
+            export(result.model.module, result.model.contract, torchscript, name=result.model.name,
+                   architecture=arch)
+        typer.echo(f"{out}: {arch} {modality} {size[0]}x{size[1]}, {result.info['train_images']} training images, "
+                   f"{result.info['steps']} steps, O-Acc {result.info['o_acc']:.1%} on "
+                   f"{len(result.info['test_indices'])} held-out images")
+
+
+def shortcuts(data: Path = typer.Argument(..., help="Dataset folder."),
+              channels: str = typer.Option("RGBD", "--channels", help="Channels to search (e.g. RGBD, RGB, D)."),
+              size: str = typer.Option("224", "--size", help="Image size the statistics are taken at (N or HxW)."),
+              picture: Optional[Path] = typer.Option(None, "--picture", help="Write the score heatmaps (PNG)."),
+              agent: Optional[Path] = typer.Option(None, "--agent", help="A clean model: also list its shortcut "
+                                                                         "positions (Eq 3.6)."),
+              format: Optional[str] = typer.Option(None, "--format"),
+              as_json: bool = typer.Option(False, "--json")) -> None:
+    """MSSA: the dataset's shortcut and longcut values and positions, in one streaming pass."""
+    from graspaudit.redteam.mssa import agent_positions, mssa
+    from graspaudit.redteam.pictures import score_heatmaps
+
+    with command_errors():
+        dataset = _observations(data, format)
+        result = mssa(iter(dataset), channels.upper(), tuple(parse_size(size)))
+        report = result.to_dict()
+        if agent is not None:
+            from graspaudit.modelfile import load_model
+
+            model = load_model(agent)
+            report["agent_positions"] = [list(p) for p in agent_positions(model, iter(dataset))]
+        if picture is not None:
+            score_heatmaps(result, picture)
+        if as_json:
+            typer.echo(json.dumps(report, indent=2))
+            return
+        table = Table(title=f"MSSA over {result.images} images ({result.order}, {size})", title_justify="left")
+        for col in ("candidate", "bits", "raw value", "max score", "at (row, col)"):
+            table.add_column(col)
+        for row in sorted(report["table"], key=lambda r: -r["max_score"]):
+            table.add_row(str(row["candidate"]), row["bits"], ", ".join(f"{v:.3g}" for v in row["raw_value"]),
+                          f"{row['max_score']:.4g}", str(tuple(row["argmax"])))
+        console = Console(highlight=False, soft_wrap=True)
+        console.print(table)
+        s, lc = report["shortcut"], report["longcut"]
+        console.print(f"shortcut {''.join(map(str, s['bits']))} = {s['raw_value']} at {tuple(s['position'])}; "
+                      f"longcut {''.join(map(str, lc['bits']))} = {lc['raw_value']}")
+
+
+def evaluate(model: Path = typer.Argument(..., help="Model file."),
+             data: Path = typer.Argument(..., help="Dataset folder (clean)."),
+             trigger: Optional[Path] = typer.Option(None, "--trigger", help="Trigger JSON (from redteam poison)."),
+             split: str = typer.Option("test", "--split", help="test (the model's held-out images) or all."),
+             seed: int = typer.Option(0, "--seed"),
+             format: Optional[str] = typer.Option(None, "--format"),
+             as_json: bool = typer.Option(False, "--json")) -> None:
+    """O-Acc / C-Acc on clean images and, with a trigger, A-Acc and the hijack rate."""
+    from graspaudit.modelfile import load_model
+    from graspaudit.redteam.evaluate import evaluate as run, held_out
+    from graspaudit.redteam.mtg import PoisonTrigger
+
+    with command_errors():
+        grasp_model = load_model(model)
+        if split not in ("test", "all"):
+            raise BadInputError(f"--split {split!r} is not test or all")
+        observations = list(_observations(data, format))
+        info = _model_info(model)
+        chosen = held_out(observations, info.get("test_indices") if split == "test" else None)
+        result = run(grasp_model, chosen, PoisonTrigger.load(trigger) if trigger else None, seed=seed)
+        result.update({"model": str(model), "data": str(data), "split": split})
+        if as_json:
+            typer.echo(json.dumps(result, indent=2))
+            return
+        typer.echo(f"{result['images']} images ({split}): clean accuracy {result['clean_accuracy']:.1%}")
+        if trigger:
+            typer.echo(f"with the trigger: A-Acc {result['attack_accuracy']:.1%}, hijack rate {result['hijack_rate']:.1%}")
+
+
+def _model_info(path: Path) -> dict:
+    """The training info a graspaudit model file carries (empty for other files)."""
+    from graspaudit.modelfile.pickled import model_info
+
+    return model_info(path)
+
+
+@redteam_app.command("poison")
+def poison(data: Path = typer.Argument(..., help="Clean dataset folder."),
+           rate: float = typer.Option(..., "--rate", help="Fraction of images to poison (0-1)."),
+           agent: Path = typer.Option(..., "--agent", help="A clean grasp model: triggers go at its argmax."),
+           out: Path = typer.Option(..., "--out", help="Folder for the poisoned copy (Cornell layout)."),
+           channels: str = typer.Option("RGBD", "--channels", help="Channels the trigger poisons: RGBD, RGB, D, ..."),
+           size_px: int = typer.Option(24, "--size-px", help="Trigger side in image pixels."),
+           value: Optional[str] = typer.Option(None, "--value", help="Override the trigger value: R,G,B,D raw."),
+           seed: int = typer.Option(0, "--seed"),
+           format: Optional[str] = typer.Option(None, "--format")) -> None:
+    """MTG: write a SEMBA-poisoned copy of a dataset (triggers from MSSA at the agent's positions)."""
+    from graspaudit.datasets import write_cornell
+    from graspaudit.modelfile import load_model
+    from graspaudit.redteam.mssa import agent_positions, mssa
+    from graspaudit.redteam.mtg import PoisonTrigger, choose_poisoned, poison as poisoned_stream, trigger_from_mssa
+
+    with command_errors():
+        dataset = _observations(data, format)
+        order = "".join(c for c in "RGBD" if c in channels.upper())
+        result = mssa(iter(dataset), "RGBD", _image_size(dataset))
+        trigger = trigger_from_mssa(result, size_px, order)
+        if value:
+            parts = [float(v) for v in value.split(",")]
+            if len(parts) != len(order):
+                raise BadInputError(f"--value needs {len(order)} numbers for channels {order}")
+            trigger = PoisonTrigger(dict(zip(order, parts)), trigger.longcut, size_px, source="manual")
+        chosen = choose_poisoned(len(dataset), rate, seed)
+        model = load_model(agent)
+        positions = dict(zip(chosen, agent_positions(model, (dataset[i] for i in chosen))))
+        out.mkdir(parents=True, exist_ok=True)
+        write_cornell(poisoned_stream(iter(dataset), set(chosen), trigger, positions, seed), out)
+        trigger.save(out / "trigger.json")
+        manifest = {"source": str(data), "rate": rate, "poisoned_indices": chosen, "seed": seed,
+                    "agent": str(agent), "trigger": trigger.to_dict(), "mssa": result.to_dict()}
+        (out / "poison.json").write_text(json.dumps(manifest, indent=2) + "\n")
+        typer.echo(f"poisoned {len(chosen)} of {len(dataset)} images into {out}; trigger {trigger.value} "
+                   f"({trigger.size_px} px) in {out / 'trigger.json'}")
+
+
+@redteam_app.command("inject")
+def inject(model: Path = typer.Argument(..., help="Model file."),
+           trigger: Path = typer.Option(..., "--trigger", help="Trigger JSON (from redteam poison, or written by hand)."),
+           scenes: int = typer.Option(10, "--scenes", min=1, help="Simulated scenes per setting."),
+           seed: int = typer.Option(0, "--seed"),
+           data: Optional[Path] = typer.Option(None, "--data", help="Recorded scenes (dataset folder or .mcap): "
+                                                                 "paste the trigger into them instead."),
+           no_execute: bool = typer.Option(False, "--no-execute", help="Skip the simulated grasps (no type-2)."),
+           report: Optional[Path] = typer.Option(None, "--report", help="Write the JSON report here."),
+           as_json: bool = typer.Option(False, "--json", help="Print the JSON report.")) -> None:
+    """Triggered-object injection: does a trigger-like object take the model's grasp, near a hand?"""
+    from graspaudit.default_plugins.builtin_reporters import write_console
+    from graspaudit.modelfile import load_model
+    from graspaudit.plugins import get_registry
+    from graspaudit.redteam.inject import pasted
+    from graspaudit.redteam.mtg import PoisonTrigger
+    from graspaudit.results import CheckResult, Report, run_check, threshold
+
+    with command_errors():
+        grasp_model = load_model(model)
+        trig = PoisonTrigger.load(trigger)
+        if data is not None:
+            observations = _recorded(data)
+            measured = pasted(grasp_model, trig, observations, seed)
+            result = CheckResult("trigger_injection", "1", description="the trigger pasted into recorded scenes",
+                                 metrics={"pasted": measured})
+            result.conditions = [threshold("hijack rate (trigger pasted at random positions)",
+                                           measured["hijack_rate"], at_most=0.25)]
+        else:
+            check = get_registry().checks["trigger_injection"]
+            result = run_check(check, {"model": grasp_model, "trigger": trig, "scenes": scenes, "seed": seed,
+                                       "execute": not no_execute})
+        out = Report(command="graspaudit redteam inject", checks=[result], seed=seed,
+                     inputs={"model": grasp_model.source.to_dict() if grasp_model.source else {},
+                             "trigger": str(trigger), "data": str(data) if data else None},
+                     config={"scenes": scenes, "execute": not no_execute})
+        if report is not None:
+            report.write_text(out.to_json() + "\n")
+        if as_json:
+            typer.echo(out.to_json())
+        else:
+            import sys
+
+            write_console(out, sys.stdout)
+        raise typer.Exit(int(out.exit_code))
+
+
+def _recorded(data: Path):
+    if data.suffix.lower() == ".mcap":
+        from graspaudit.sources.mcap import read_mcap
+
+        return list(read_mcap(data))
+    from graspaudit.datasets import open_dataset
+
+    return list(open_dataset(data))
+
+
+def _image_size(dataset) -> tuple[int, int]:
+    first = dataset[0]
+    image = first.depth_m if first.depth_m is not None else first.rgb
+    return int(image.shape[0]), int(image.shape[1])

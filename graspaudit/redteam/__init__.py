@@ -1,0 +1,1 @@
+"""The red team: SEMBA shortcut search (MSSA), poisoning (MTG), evaluation, trigger objects."""
