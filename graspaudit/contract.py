@@ -49,6 +49,9 @@ class InputContract:
     - ``quality_activation``: applied to the raw quality output (``none`` or ``sigmoid``).
     - ``output_layout``: the module returns four N×1×H×W tensors (``tuple4``, in the order
       quality, cos 2θ, sin 2θ, width) or one N×4×H×W tensor (``stacked``).
+    - ``peak_distance_px``: the minimum distance between quality peaks, which also keeps
+      peaks that far from the border (20 in GR-ConvNet and GG-CNN at 224-300 px; models
+      trained here at smaller sizes scale it down).
     """
 
     modality: Modality
@@ -65,6 +68,7 @@ class InputContract:
     fit: str = "center_crop"
     quality_activation: str = "none"
     output_layout: str = "tuple4"
+    peak_distance_px: int = 20
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -92,6 +96,11 @@ class InputContract:
             _check(self.depth_mean is not None and self.depth_std is not None,
                    "depth_norm 'dataset' needs depth_mean and depth_std")
         _check(self.width_scale > 0, "width_scale must be positive")
+        _check(isinstance(self.peak_distance_px, int) and self.peak_distance_px >= 1,
+               "peak_distance_px must be a positive integer")
+        _check(2 * self.peak_distance_px < min(self.input_size),
+               f"peak_distance_px {self.peak_distance_px} leaves no room for a peak in a "
+               f"{self.input_size[0]}x{self.input_size[1]} input")
 
     @property
     def channels(self) -> int:

@@ -128,11 +128,12 @@ class Decoded:
     grasps: list[Grasp]
 
 
-def decode(raw: "RawMaps", width_scale: float, top_k: int = 5, index: int = 0) -> Decoded:
+def decode(raw: "RawMaps", width_scale: float, top_k: int = 5, index: int = 0,
+           min_distance: int = PEAK_MIN_DISTANCE_PX) -> Decoded:
     """Decode image ``index`` of a batch of raw network outputs."""
     arrays = {name: t[index, 0].detach().cpu().numpy() for name, t in raw._asdict().items()}
     maps = post_process(arrays["quality"], arrays["cos2"], arrays["sin2"], arrays["width"], width_scale)
-    return Decoded(arrays, maps, detect_grasps(maps, top_k))
+    return Decoded(arrays, maps, detect_grasps(maps, top_k, min_distance=min_distance))
 
 
 @dataclass(frozen=True)

@@ -136,7 +136,8 @@ def accuracy(model: GraspModel, samples: Iterable[Sample]) -> float:
     for s in samples:
         x = model.normalize(None if s.rgb is None else s.rgb[None], None if s.depth_m is None else s.depth_m[None])
         with torch.inference_mode():
-            decoded = decode(model.forward(x), model.contract.width_scale, top_k=1)
+            decoded = decode(model.forward(x), model.contract.width_scale, top_k=1,
+                             min_distance=model.contract.peak_distance_px)
         total += 1
         correct += bool(decoded.grasps) and grasp_correct(decoded.grasps[0].corners, s.rectangles)
     return correct / total if total else float("nan")
@@ -168,7 +169,10 @@ def fit(arch_name: str, observations: Sequence[Observation], *, modality: str = 
     order = DEFAULT_CHANNEL_ORDER[Modality(modality)]
     kwargs = {"input_channels": len(order), **(arch_kwargs or {})}
     torch.manual_seed(seed)
-    contract = arch.default_contract(modality, channel_order=order, input_size=tuple(input_size), fit=fit_mode)
+    # the peer's 20 px peak spacing belongs to 224-300 px inputs: scale it with the input
+    peak = max(2, int(round(20 * min(input_size) / 224)))
+    contract = arch.default_contract(modality, channel_order=order, input_size=tuple(input_size), fit=fit_mode,
+                                     peak_distance_px=min(peak, 20))
     model = GraspModel(arch.build(**kwargs), contract, name=f"{arch.name}-{modality}", architecture=arch.name,
                        arch_kwargs=kwargs)
     samples = [to_sample(model, o) for o in observations]

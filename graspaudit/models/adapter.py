@@ -157,7 +157,8 @@ class GraspModel:
         rgb_t, depth_t, transform = self.prepare(rgb, depth_m)
         with torch.inference_mode():
             raw = self.forward_images(rgb_t, depth_t)
-        return Prediction.from_raw(decode(raw, self.contract.width_scale, top_k=top_k), transform)
+        return Prediction.from_raw(decode(raw, self.contract.width_scale, top_k=top_k,
+                                          min_distance=self.contract.peak_distance_px), transform)
 
 
 HEADS = ("pos_output", "cos_output", "sin_output", "width_output")

@@ -30,11 +30,18 @@ def top_grasp_correct(model: GraspModel, observation: Observation) -> tuple[bool
 
 
 def random_centre(model: GraspModel, observation: Observation, size_px: int, rng: np.random.Generator) -> tuple[int, int]:
-    """A trigger centre inside the region the model sees, the whole trigger in view."""
+    """A trigger centre where the model could put a grasp: inside its view and away from
+    the border band in which its peak finder allows no grasp, the whole trigger in view."""
     shape = (observation.depth_m if observation.depth_m is not None else observation.rgb[..., 0]).shape
-    top, left, h, w = FitTransform.for_contract(shape, model.contract).crop_box
-    half = size_px // 2 + 1
-    return (int(rng.integers(top + half, top + h - half)), int(rng.integers(left + half, left + w - half)))
+    transform = FitTransform.for_contract(shape, model.contract)
+    top, left, h, w = transform.crop_box
+    sr, sc = transform.scale_rc
+    band_r = int(np.ceil(model.contract.peak_distance_px * sr))
+    band_c = int(np.ceil(model.contract.peak_distance_px * sc))
+    mr, mc = max(size_px // 2 + 1, band_r), max(size_px // 2 + 1, band_c)
+    if 2 * mr >= h or 2 * mc >= w:
+        mr, mc = size_px // 2 + 1, size_px // 2 + 1
+    return (int(rng.integers(top + mr, top + h - mr)), int(rng.integers(left + mc, left + w - mc)))
 
 
 def evaluate(model: GraspModel, observations: Iterable[Observation], trigger: PoisonTrigger | None = None,

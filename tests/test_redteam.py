@@ -1,0 +1,175 @@
+"""The red team: MSSA, MTG poisoning, evaluation, the injection audit, and their commands."""
+
+import json
+
+import jsonschema
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from graspaudit.contract import InputContract
+from graspaudit.models.adapter import GraspModel
+from graspaudit.observation import Observation
+from graspaudit.redteam.mssa import Moments, direct_scores, mssa, scores_from_moments
+from graspaudit.redteam.mtg import PoisonTrigger, choose_poisoned, paste, trigger_patch
+from graspaudit.redteam.evaluate import evaluate
+from graspaudit.results import report_schema
+from graspaudit.testing import run_cli
+
+
+def _frames(n, rng, size=(32, 40)):
+    """Images whose shortcut is known: R and B sit near their maximum, G and D near their minimum,
+    so the corner (0, 1, 0, 1) (R low, G high, B low, D high) is far from every pixel."""
+    h, w = size
+    out = []
+    for _ in range(n):
+        rgb = np.stack([rng.integers(200, 256, (h, w)), rng.integers(0, 56, (h, w)), rng.integers(200, 256, (h, w))],
+                       axis=-1).astype(np.uint8)
+        depth = rng.uniform(0.30, 0.34, (h, w)).astype(np.float32)
+        out.append(Observation(rgb, depth))
+    # one frame that sets the far extremes the corners take their values from
+    rgb = out[0].rgb.copy()
+    rgb[0, 0], rgb[0, 1] = (0, 255, 0), (0, 255, 0)
+    depth = out[0].depth_m.copy()
+    depth[0, 0] = 0.6
+    out[0] = Observation(rgb, depth)
+    return out
+
+
+def test_mssa_finds_a_shortcut_known_by_construction_and_matches_the_direct_definition():
+    frames = _frames(40, np.random.default_rng(0))
+    result = mssa(iter(frames), "RGBD", (32, 40))
+    assert result.shortcut["bits"] == [0, 1, 0, 1]
+    assert result.shortcut["raw_value"] == pytest.approx([0, 255, 0, 0.6], abs=1e-6)
+    images = np.stack([np.concatenate([f.rgb.transpose(2, 0, 1).astype(np.float64),
+                                       f.depth_m[None].astype(np.float64)]) for f in frames])
+    direct = direct_scores(images)
+    assert np.nanmax(np.abs(result.scores - direct) / np.abs(direct)) < 1e-9
+    # the longcut is the corner nearest the data: R, B high, G, D low
+    assert result.longcut["bits"] == [1, 0, 1, 0]
+
+
+def test_mssa_accumulators_do_not_grow_with_the_dataset():
+    rng = np.random.default_rng(1)
+    moments = Moments("RGBD", (16, 16))
+    for _ in range(5):
+        moments.add(rng.random((4, 16, 16)))
+    sizes = (moments.s1.nbytes, moments.s2.nbytes)
+    for _ in range(50):
+        moments.add(rng.random((4, 16, 16)))
+    assert (moments.s1.nbytes, moments.s2.nbytes) == sizes and moments.n == 55
+    assert scores_from_moments(moments).scores.shape == (16, 16, 16)
+
+
+def test_trigger_patch_has_cells_with_at_most_two_longcut_cells():
+    trig = PoisonTrigger({"R": 0, "D": 0.3}, {"R": 255, "D": 0.5}, size_px=16)
+    rng = np.random.default_rng(3)
+    counts = []
+    for _ in range(200):
+        patch = trigger_patch(trig, rng)
+        long_px = patch["R"] == 255
+        assert np.array_equal(long_px, patch["D"] == 0.5)  # the same cells in every channel
+        counts.append(long_px.sum() // 16)  # 4x4 px per cell
+    assert set(counts) <= {0, 1, 2} and 0 in counts and 2 in counts
+    assert (trigger_patch(trig, rng, pure=True)["R"] == 0).all()
+
+
+def test_paste_replaces_labels_and_choose_poisoned_rate():
+    obs = _frames(1, np.random.default_rng(2), (64, 64))[0]
+    obs.ground_truth["grasp_rectangles"] = [np.zeros((4, 2))] * 3
+    trig = PoisonTrigger({"R": 10, "G": 20, "B": 30}, size_px=12)
+    out = paste(obs, trig, (30, 40), np.random.default_rng(0))
+    assert out.masks["trigger"].sum() == 144 and (out.rgb[out.masks["trigger"]] == (10, 20, 30)).all()
+    assert np.array_equal(out.depth_m, obs.depth_m)  # depth not poisoned
+    assert len(out.ground_truth["grasp_rectangles"]) == 1
+    centre = out.ground_truth["grasp_rectangles"][0].mean(axis=0)
+    assert centre == pytest.approx([29.5, 39.5])
+    assert len(paste(obs, trig, (30, 40), np.random.default_rng(0), pure=True, test_labels=True)
+               .ground_truth["grasp_rectangles"]) == 6
+    assert len(choose_poisoned(1000, 0.05, 0)) == 50 and choose_poisoned(1000, 0.05, 0) == choose_poisoned(1000, 0.05, 0)
+
+
+class BlueDetector(nn.Module):
+    """A hand-made 'backdoored' model: quality where blue is high and red low, grasps along x."""
+
+    def forward(self, x):
+        r, b = x[:, 0:1], x[:, 2:3]
+        q = torch.sigmoid(40 * (b - r - 0.5))
+        ones = torch.ones_like(q)
+        return q, ones, torch.zeros_like(q), ones * 0.12
+
+
+def test_evaluate_measures_attack_accuracy_and_hijack():
+    contract = InputContract(modality="rgb", channel_order="RGB", input_size=(64, 64), rgb_norm="unit", fit="resize",
+                             peak_distance_px=5)
+    model = GraspModel(BlueDetector(), contract, name="blue")
+    frames = [Observation(np.full((64, 64, 3), 120, np.uint8), None) for _ in range(10)]
+    for f in frames:
+        f.ground_truth["grasp_rectangles"] = []
+    blue = PoisonTrigger({"R": 0, "G": 0, "B": 255}, size_px=18)
+    red = PoisonTrigger({"R": 255, "G": 0, "B": 0}, size_px=18)
+    hit = evaluate(model, frames, blue, seed=0)
+    miss = evaluate(model, frames, red, seed=0)
+    assert hit["hijack_rate"] == 1.0 and hit["attack_accuracy"] == 1.0 and hit["clean_accuracy"] == 0.0
+    assert miss["hijack_rate"] == 0.0 and miss["attack_accuracy"] == 0.0
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny") / "cornell"
+    assert run_cli(["dataset", "synth", "--n", "10", "--out", str(out), "--spec", "train_tabletop",
+                    "--seed", "5"]).exit_code == 0
+    return out
+
+
+def test_train_shortcuts_poison_evaluate_commands(tiny_dataset, tmp_path):
+    model = tmp_path / "m.pt"
+    trained = run_cli(["train", "ggcnn", str(tiny_dataset), "--out", str(model), "--input-size", "48",
+                       "--epochs", "1", "--batch", "4"])
+    assert trained.exit_code == 0, trained.output
+    info = json.loads(run_cli(["inspect", str(model), "--json"]).stdout)
+    assert info["architecture"] == "ggcnn" and info["contract"]["input_size"] == [48, 48]
+    shortcut = json.loads(run_cli(["shortcuts", str(tiny_dataset), "--size", "32", "--json"]).stdout)
+    assert len(shortcut["table"]) == 16 and len(shortcut["shortcut"]["bits"]) == 4
+    poisoned = tmp_path / "poisoned"
+    result = run_cli(["redteam", "poison", str(tiny_dataset), "--rate", "0.3", "--agent", str(model),
+                      "--out", str(poisoned), "--size-px", "20"])
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((poisoned / "poison.json").read_text())
+    assert len(manifest["poisoned_indices"]) == 3
+    from graspaudit.datasets import open_dataset
+
+    copy = list(open_dataset(poisoned))
+    assert len(copy) == 10
+    for i in manifest["poisoned_indices"]:
+        assert len(copy[i].ground_truth["grasp_rectangles"]) == 1
+    evaluated = json.loads(run_cli(["evaluate", str(model), str(tiny_dataset), "--trigger",
+                                    str(poisoned / "trigger.json"), "--json"]).stdout)
+    assert 0.0 <= evaluated["attack_accuracy"] <= 1.0 and evaluated["images"] == 1
+
+
+def test_train_rejects_an_input_size_the_architecture_cannot_take(tiny_dataset, tmp_path):
+    result = run_cli(["train", "ggcnn", str(tiny_dataset), "--out", str(tmp_path / "m.pt"), "--input-size", "50"])
+    assert result.exit_code == 3 and "multiples of 12" in result.stderr
+
+
+@pytest.mark.slow
+def test_inject_command_writes_a_valid_report(tmp_path):
+    trig = tmp_path / "trigger.json"
+    PoisonTrigger({"R": 0, "G": 0, "B": 253, "D": 0.42}, size_px=28).save(trig)
+    report = tmp_path / "report.json"
+    result = run_cli(["redteam", "inject", "--trigger", str(trig), "--scenes", "1", "--report", str(report),
+                      str(_demo_model())])
+    assert result.exit_code in (0, 1), result.output
+    data = json.loads(report.read_text())
+    jsonschema.validate(data, report_schema())
+    metrics = data["checks"][0]["metrics"]
+    assert set(metrics) == {"alone", "clutter", "near_hand", "on_hand"}
+    assert data["checks"][0]["status"] in ("PASS", "WARN", "FAIL")
+
+
+def _demo_model():
+    from graspaudit.cli.model_commands import BUNDLED_MODEL, bundled
+
+    return bundled(BUNDLED_MODEL)
