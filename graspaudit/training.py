@@ -162,7 +162,7 @@ def fit(arch_name: str, observations: Sequence[Observation], *, modality: str = 
         test_fraction: float = 0.1, progress: Callable[[int, int, float], None] | None = None) -> TrainResult:
     """Train a built-in architecture on observations with grasp rectangles: an image-wise
     split, augmented batches, Adam, then O-Acc on the held-out images."""
-    from graspaudit.contract import DEFAULT_CHANNEL_ORDER, InputContract, Modality
+    from graspaudit.contract import DEFAULT_CHANNEL_ORDER, Modality
     from graspaudit.plugins import get_registry
 
     arch = get_registry().architecture(arch_name)

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pytest
 
 from graspaudit.exitcodes import ExitCode
 from graspaudit.testing import run_cli

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pybullet as pb
-import pytest
 
 from graspaudit.sim.gripper import EJECTION_SPEED_MPS, WorldGrasp, execute_grasp, grasp_from_pixel
 from graspaudit.sim.scene import build_scene

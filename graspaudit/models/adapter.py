@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import torch
@@ -13,6 +13,9 @@ from torch import nn
 from graspaudit.contract import InputContract
 from graspaudit.errors import BadInputError
 from graspaudit.imaging import FitTransform, fill_depth_holes, fit_image
+
+if TYPE_CHECKING:
+    from graspaudit.grasp import Prediction
 
 
 class RawMaps(NamedTuple):

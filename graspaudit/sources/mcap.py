@@ -11,9 +11,8 @@ See docs/mcap.md.
 from __future__ import annotations
 
 import json
-from bisect import insort
 from collections import Counter
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -22,228 +21,16 @@ from mcap.reader import NonSeekingReader
 from graspaudit.errors import BadInputError
 from graspaudit.observation import Observation
 from graspaudit.sources import ros_msgs as rm
-from graspaudit.sources.mcap_read import (MAGIC, Decoders, Recording, TopicInfo, Unreadable, damaged_error,
+from graspaudit.sources.mcap_read import (MAGIC, Decoders, Recording, Unreadable, damaged_error,
                                           open_recording, readable_stamps)
+from graspaudit.sources.mcap_pairing import Item, Pairer
+from graspaudit.sources.mcap_topics import _WORDS, Plan, resolve_topics
 from graspaudit.sources.mcap_write import write_mcap
 from graspaudit.sources.ros_msgs import McapTopics
 
 __all__ = ["McapTopics", "McapFrames", "read_mcap", "mcap_info", "write_mcap", "DEFAULT_TOLERANCE_MS"]
 
 DEFAULT_TOLERANCE_MS = 20.0
-_WORDS = {"color": "colour image", "depth": "depth image", "camera_info": "camera info", "gt": "ground truth"}
-
-
-# ---------------------------------------------------------------- which topic is what
-
-
-@dataclass(frozen=True)
-class Plan:
-    """The topics a read uses, by role."""
-
-    color: str
-    depth: str
-    camera_info: str | None
-    masks: dict[str, str]
-    ground_truth: str | None
-    naming: str
-    schemas: dict[str, str]
-
-    @property
-    def roles(self) -> dict[str, str]:
-        roles = {self.color: "color", self.depth: "depth"}
-        if self.camera_info:
-            roles[self.camera_info] = "camera_info"
-        roles.update({t: f"mask:{n}" for n, t in self.masks.items()})
-        if self.ground_truth:
-            roles[self.ground_truth] = "gt"
-        return roles
-
-
-def _listing(infos: dict[str, TopicInfo], only: set[str] | None = None, most: int = 8) -> str:
-    rows = [f"{t} ({i.schema or i.encoding or 'no schema'})" for t, i in sorted(infos.items())
-            if only is None or i.schema in only]
-    if not rows:
-        return "none"
-    return ", ".join(rows[:most]) + (f" and {len(rows) - most} more" if len(rows) > most else "")
-
-
-def resolve_topics(name: str, infos: dict[str, TopicInfo], topics: McapTopics,
-                   require_messages: bool = True) -> Plan:
-    """Pick each role's topic: the user's, else the realsense-ros 4.x or older names the file has."""
-    flags = [(topics.color, "--color-topic"), (topics.depth, "--depth-topic"),
-             (topics.camera_info, "--camera-info-topic"), (topics.ground_truth, "--ground-truth-topic")]
-    flags += [(t, f"mask {n!r}") for n, t in (topics.masks or {}).items()]
-    for given, flag in flags:
-        if given and given not in infos:
-            raise BadInputError(f"{name} has no topic {given} (from {flag}); its topics are: {_listing(infos)}",
-                                hint=f"pass one of its topics as {flag}")
-    color, depth, naming = topics.color, topics.depth, "given"
-    if color is None or depth is None:
-        found = next((n for n in rm.NAMINGS if (color or n.color) in infos and (depth or n.depth) in infos), None)
-        if found is None:
-            _explain_missing(name, infos, color)
-        color, depth, naming = color or found.color, depth or found.depth, found.name
-    info_candidates = [topics.camera_info] if topics.camera_info else [
-        color.rsplit("/", 1)[0] + "/camera_info", *(n.camera_info for n in rm.NAMINGS if n.color == color)]
-    camera_info = next((t for t in info_candidates if t in infos), None)
-    masks = dict(topics.masks) if topics.masks is not None else {
-        t[len(rm.MASK_PREFIX):]: t for t in sorted(infos) if t.startswith(rm.MASK_PREFIX) and len(t) > len(rm.MASK_PREFIX)}
-    gt = topics.ground_truth or (rm.GROUND_TRUTH_TOPIC if rm.GROUND_TRUTH_TOPIC in infos else None)
-    wanted = [("color", color, rm.IMAGE_SCHEMAS), ("depth", depth, rm.IMAGE_SCHEMAS),
-              ("camera_info", camera_info, rm.CALIBRATION_SCHEMAS)]
-    wanted += [(f"'{n}' mask", t, rm.IMAGE_SCHEMAS) for n, t in masks.items()]
-    for role, topic, schemas in wanted:
-        if topic is not None and infos[topic].schema not in schemas:
-            raise BadInputError(f"{name}: {topic} ({_WORDS.get(role, role)} topic) carries "
-                                f"{infos[topic].schema or 'messages with no schema'}, which graspaudit cannot read "
-                                f"as that (it reads {', '.join(sorted(schemas))})",
-                                hint="pass the right topic: " + _listing(infos, schemas))
-    if gt is not None and infos[gt].schema != rm.STRING_SCHEMA and infos[gt].encoding != "json":
-        raise BadInputError(f"{name}: ground-truth topic {gt} carries {infos[gt].schema}, not JSON "
-                            f"(a {rm.STRING_SCHEMA} or a json channel)", hint="see docs/mcap.md")
-    used = [color, depth, camera_info, gt, *masks.values()]
-    used = [t for t in used if t]
-    if len(set(used)) != len(used):
-        raise BadInputError(f"{name}: one topic is given two roles ({', '.join(used)})",
-                            hint="give colour, depth, camera info and masks different topics")
-    if require_messages:
-        for role, topic in (("colour", color), ("depth", depth)):
-            if infos[topic].count == 0:
-                raise BadInputError(f"{name} has the {role} topic {topic}, but no messages on it",
-                                    hint="check the recorder subscribed to the camera")
-        camera_info = camera_info if camera_info and infos[camera_info].count != 0 else None
-        gt = gt if gt and infos[gt].count != 0 else None
-        masks = {n: t for n, t in masks.items() if infos[t].count != 0}
-    return Plan(color, depth, camera_info, masks, gt, naming, {t: infos[t].schema for t in used})
-
-
-def _explain_missing(name: str, infos: dict[str, TopicInfo], color: str | None) -> None:
-    color = color or next((n.color for n in rm.NAMINGS if n.color in infos), None)
-    if color is None:
-        raise BadInputError(f"{name} has none of the colour/depth topics graspaudit looks for "
-                            f"({rm.REALSENSE_4X.color} and {rm.REALSENSE_4X.depth}, or the older "
-                            f"{rm.REALSENSE_LEGACY.color} and {rm.REALSENSE_LEGACY.depth}); "
-                            f"its topics are: {_listing(infos)}", hint="pass --color-topic and --depth-topic")
-    unaligned = next((n.unaligned_depth for n in rm.NAMINGS if n.unaligned_depth in infos), None)
-    extra = f"; {unaligned} is there, but that depth is not aligned to colour" if unaligned else ""
-    raise BadInputError(f"{name} has the colour topic {color} but no colour-aligned depth topic "
-                        f"({' or '.join(n.depth for n in rm.NAMINGS)}){extra}; its image topics are: "
-                        f"{_listing(infos, rm.IMAGE_SCHEMAS)}",
-                        hint="pass --depth-topic, or record with align_depth.enable:=true")
-
-
-# ---------------------------------------------------------------- pairing by timestamp
-
-
-@dataclass(order=True)
-class Item:
-    """One decoded message waiting to be paired: its stamp (ns) and what it carries."""
-
-    stamp: int
-    seq: int
-    payload: Any = field(compare=False)
-    where: str = field(compare=False)
-
-
-@dataclass
-class _Stream:
-    latest_only: bool  # camera info: the nearest one, shared by frames; others: used once
-    items: list[Item] = field(default_factory=list)
-    newest: int | None = None
-    done: bool = False
-
-
-class Pairer:
-    """Pairs each colour frame, in time order, with the nearest unused message of every other
-    stream within the tolerance (camera info: the nearest, whatever its distance).
-
-    A colour frame is decided once every stream has a message later than it by more than the
-    tolerance (or has ended, or the colour stream is ``horizon`` ahead), so memory holds only
-    frames still waiting. A colour frame without depth is skipped and counted, as is depth
-    no colour frame took.
-    """
-
-    def __init__(self, streams: dict[str, bool], tolerance_ns: int, horizon_ns: int | None = None):
-        self.tolerance = tolerance_ns
-        self.horizon = horizon_ns if horizon_ns is not None else max(1_000_000_000, 10 * tolerance_ns)
-        self.streams = {role: _Stream(latest) for role, latest in streams.items()}
-        self.pending: list[Item] = []
-        self.color_newest: int | None = None
-        self.unpaired_color = self.unpaired_depth = 0
-        self.nearest_miss_ns: int | None = None
-        self._seq = 0
-
-    def push(self, role: str, item: Item) -> list[tuple[Item, dict[str, Item]]]:
-        self._seq += 1
-        item.seq = self._seq
-        if role == "color":
-            insort(self.pending, item)
-            self.color_newest = item.stamp if self.color_newest is None else max(self.color_newest, item.stamp)
-        else:
-            s = self.streams[role]
-            insort(s.items, item)
-            s.newest = item.stamp if s.newest is None else max(s.newest, item.stamp)
-            if not self.pending:  # nothing to pair with yet: keep only the last horizon
-                floor = s.newest - self.horizon
-                self._prune(role, s, floor if self.color_newest is None else max(floor, self.color_newest))
-        return self._drain()
-
-    def finish(self) -> list[tuple[Item, dict[str, Item]]]:
-        for s in self.streams.values():
-            s.done = True
-        out = self._drain()
-        if "depth" in self.streams:
-            self.unpaired_depth += len(self.streams["depth"].items)
-            self.streams["depth"].items.clear()
-        return out
-
-    def _ready(self, c: Item) -> bool:
-        if self.color_newest - c.stamp > self.horizon:
-            return True
-        for s in self.streams.values():
-            if s.done:
-                continue
-            if (not s.items) if s.latest_only else (s.newest is None or s.newest <= c.stamp + self.tolerance):
-                return False
-        return True
-
-    def _drain(self) -> list[tuple[Item, dict[str, Item]]]:
-        out = []
-        while self.pending and self._ready(self.pending[0]):
-            c = self.pending.pop(0)
-            matched = {}
-            for role, s in self.streams.items():
-                near = [m for m in s.items if s.latest_only or abs(m.stamp - c.stamp) <= self.tolerance]
-                if near:
-                    best = min(near, key=lambda m: (abs(m.stamp - c.stamp), m.stamp))
-                    matched[role] = best
-                    if not s.latest_only:
-                        s.items.remove(best)
-                elif role == "depth" and s.items:
-                    miss = min(abs(m.stamp - c.stamp) for m in s.items)
-                    self.nearest_miss_ns = miss if self.nearest_miss_ns is None else min(self.nearest_miss_ns, miss)
-            if "depth" in matched or "depth" not in self.streams:
-                out.append((c, matched))
-            else:
-                self.unpaired_color += 1
-            for role, s in self.streams.items():
-                self._prune(role, s, c.stamp)
-        return out
-
-    def _prune(self, role: str, s: _Stream, stamp: int) -> None:
-        """Drop what no later colour frame (none older than ``stamp``) can take."""
-        if s.latest_only:
-            older = [m for m in s.items if m.stamp <= stamp]
-            if len(older) > 1:
-                s.items = s.items[len(older) - 1:]
-            return
-        keep = [m for m in s.items if m.stamp >= stamp - self.tolerance]
-        if role == "depth":
-            self.unpaired_depth += len(s.items) - len(keep)
-        s.items = keep
-
-
-# ---------------------------------------------------------------- reading
 
 
 def _tolerance_ns(tolerance_ms: float) -> int:
