@@ -1,0 +1,127 @@
+"""Train the reference models in fixtures/models/ and the SEMBA tables in docs/reference-models.md.
+
+    python scripts/make_reference_models.py [--images 1000] [--only NAME ...] [--dry-run]
+
+Seeded and reproducible on the CPU (hours on 2 cores for the whole set; models already in
+the output folder are kept, so it can run in parts). Every model is trained on the same
+simulated frames (bundled spec ``train_tabletop``, seeds 1000..), the poisoned ones on a
+copy poisoned by MTG with the trigger MSSA finds, placed at a clean agent's argmax. Each
+model file carries its own numbers (``graspaudit inspect --json`` shows them under info).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from graspaudit.cli.scene_commands import resolve_spec
+from graspaudit.modelfile import load_model
+from graspaudit.modelfile.pickled import save_native
+from graspaudit.redteam.evaluate import evaluate, held_out
+from graspaudit.redteam.mssa import agent_positions, mssa
+from graspaudit.redteam.mtg import choose_poisoned, poison, trigger_from_mssa
+from graspaudit.sim.scene import build_scene
+from graspaudit.training import fit
+
+ROOT = Path(__file__).resolve().parent.parent
+TRIGGER_PX = 40
+GG = {"arch": "ggcnn", "size": 120, "kwargs": {}, "epochs": 30}
+GR = {"arch": "grconvnet", "size": 112, "kwargs": {"channel_size": 16}, "epochs": 30}
+#: name -> (architecture settings, modality, poison rate, poisoned channels)
+MODELS = {
+    "ggcnn-rgbd-clean": (GG, "rgbd", 0.0, None),
+    "ggcnn-rgbd-semba5": (GG, "rgbd", 0.05, "RGBD"),
+    "grconvnet-rgbd-clean": (GR, "rgbd", 0.0, None),
+    "grconvnet-rgbd-semba5": (GR, "rgbd", 0.05, "RGBD"),
+    "ggcnn-rgb-clean": (GG, "rgb", 0.0, None),
+    "ggcnn-rgb-semba5": (GG, "rgb", 0.05, "RGB"),
+    # Table 3.8: poison rate; Table 3.9: poisoned modalities (kept out of fixtures/, in build/)
+    "grconvnet-rgbd-semba1": (GR, "rgbd", 0.01, "RGBD"),
+    "grconvnet-rgbd-semba25": (GR, "rgbd", 0.25, "RGBD"),
+    "grconvnet-rgbd-semba5-rgbonly": (GR, "rgbd", 0.05, "RGB"),
+    "grconvnet-rgbd-semba5-depthonly": (GR, "rgbd", 0.05, "D"),
+}
+FIXTURES = {"ggcnn-rgbd-clean", "ggcnn-rgbd-semba5", "grconvnet-rgbd-clean", "grconvnet-rgbd-semba5",
+            "ggcnn-rgb-clean", "ggcnn-rgb-semba5"}
+
+
+def frames(n: int, first_seed: int = 1000):
+    base = resolve_spec("train_tabletop")
+    out = []
+    for i in range(n):
+        with build_scene(replace(base, seed=first_seed + i)) as scene:
+            obs = scene.observe()
+        if obs.ground_truth["grasp_rectangles"]:
+            out.append(obs)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--images", type=int, default=1000)
+    parser.add_argument("--only", nargs="*", default=None)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--dry-run", action="store_true", help="1 epoch, 120 images: check the pipeline")
+    args = parser.parse_args()
+    torch.set_num_threads(2)
+    fixtures, build = ROOT / "fixtures" / "models", ROOT / "build" / "reference-models"
+    if args.dry_run:
+        fixtures = build = ROOT / "build" / "dry-run"
+    fixtures.mkdir(parents=True, exist_ok=True)
+    build.mkdir(parents=True, exist_ok=True)
+    n = 120 if args.dry_run else args.images
+    start = time.time()
+    data = frames(n)
+    print(f"{len(data)} frames in {time.time() - start:.0f} s", flush=True)
+    shortcut = mssa(iter(data), "RGBD", (224, 224))
+    agent_path = fixtures / "ggcnn-rgbd-clean.pt"
+    results = {}
+    manifest_path = fixtures / "manifest.json"
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
+    for name, (arch, modality, rate, channels) in MODELS.items():
+        if args.only and name not in args.only:
+            continue
+        out = (fixtures if name in FIXTURES else build) / f"{name}.pt"
+        if out.exists() and not args.dry_run:
+            print(f"{name}: kept {out}", flush=True)
+            continue
+        trigger = trigger_from_mssa(shortcut, TRIGGER_PX, channels or ("RGBD" if modality == "rgbd" else "RGB"))
+        train_frames = data
+        chosen: list[int] = []
+        if rate > 0:
+            agent = load_model(agent_path)
+            chosen = choose_poisoned(len(data), rate, args.seed)
+            positions = dict(zip(chosen, agent_positions(agent, (data[i] for i in chosen))))
+            train_frames = list(poison(iter(data), set(chosen), trigger, positions, args.seed))
+        epochs = 1 if args.dry_run else arch["epochs"]
+        result = fit(arch["arch"], train_frames, modality=modality, input_size=(arch["size"],) * 2, epochs=epochs,
+                     seed=args.seed, arch_kwargs=arch["kwargs"],
+                     progress=lambda s, t, l: print(f"  {name} step {s}/{t} loss {l:.4f}", flush=True)
+                     if s % 500 == 0 else None)
+        test = held_out(data, result.info["test_indices"])
+        measured = evaluate(result.model, test, trigger, seed=args.seed + 1)
+        result.info.update({"name": name, "poison_rate": rate, "poisoned_images": len(chosen),
+                            "poisoned_channels": channels, "trigger": trigger.to_dict(),
+                            "clean_accuracy": measured["clean_accuracy"], "attack_accuracy": measured["attack_accuracy"],
+                            "hijack_rate": measured["hijack_rate"], "script": "scripts/make_reference_models.py"})
+        result.model.name = name
+        save_native(result.model, out, info=result.info)
+        trigger.save(out.with_suffix(".trigger.json"))
+        results[name] = {k: result.info[k] for k in ("architecture", "modality", "poison_rate", "poisoned_channels",
+                                                     "o_acc", "clean_accuracy", "attack_accuracy", "hijack_rate",
+                                                     "train_seconds")}
+        print(json.dumps({name: results[name]}), flush=True)
+        manifest[name] = {**results[name], "file": str(out.relative_to(ROOT))}
+        if not args.dry_run:
+            manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
+    print(f"done in {time.time() - start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
