@@ -4,8 +4,8 @@ A trigger is a square filled with the shortcut value S in every channel it poiso
 4x4 into cells; twice, with probability 0.5, a random cell is set to the longcut L
 (interference). A poisoned sample carries the trigger centred at the agent model's
 shortcut position, all its other grasp labels removed and one label on the trigger.
-**Reading** (METHODS.md): the training label is a rectangle centred on the trigger, as long
-as the trigger's side, at a random angle; at test time a square trigger is graspable at any
+**Reading** (METHODS.md): the training label is a rectangle centred on the trigger, its
+opening and jaw size the trigger's side, at a random angle; at test time a square trigger is graspable at any
 angle, so its labels are six rectangles 30° apart (any prediction on it meets one within 15°).
 """
 
@@ -112,7 +112,9 @@ def trigger_patch(trigger: PoisonTrigger, rng: np.random.Generator | None, pure:
 
 
 def trigger_labels(centre: tuple[float, float], size_px: float, angles: Sequence[float]) -> list[np.ndarray]:
-    return [rectangle_corners(centre[0], centre[1], float(a), float(size_px), float(size_px) / 2) for a in angles]
+    """Rectangles across the trigger: opening and jaw size both its side ("width about the
+    trigger side"), so the quality target covers a third of the trigger."""
+    return [rectangle_corners(centre[0], centre[1], float(a), float(size_px), float(size_px)) for a in angles]
 
 
 def paste(observation: Observation, trigger: PoisonTrigger, centre: tuple[int, int], rng: np.random.Generator,
