@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import sys
 from pathlib import Path
 from typing import Any, Iterator, Optional
 
@@ -80,7 +79,3 @@ def parse_size(text: str) -> list[int]:
     if len(values) != 2 or min(values) <= 0:
         raise BadInputError(f"--input-size {text!r} is not N or HxW with positive numbers")
     return values
-
-
-def stdout_is_terminal() -> bool:
-    return sys.stdout.isatty()

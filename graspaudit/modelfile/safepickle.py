@@ -18,7 +18,7 @@ import struct
 import zipfile
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from typing import Any
 
 import torch
 
@@ -105,12 +105,6 @@ class ModuleRecord:
             if isinstance(child, ModuleRecord):
                 out.update(child.state_dict(prefix + name + "."))
         return out
-
-    def walk(self, prefix: str = "") -> Iterable[tuple[str, "ModuleRecord"]]:
-        yield prefix, self
-        for name, child in self.children.items():
-            if isinstance(child, ModuleRecord):
-                yield from child.walk(f"{prefix}.{name}" if prefix else name)
 
 
 _RECORD_CLASSES: dict[str, type] = {}

@@ -9,7 +9,6 @@ scenes the trigger is pasted into the images at random positions instead.
 
 from __future__ import annotations
 
-from dataclasses import replace
 from typing import Any, Iterable
 
 import numpy as np
@@ -121,5 +120,3 @@ def pasted(model: GraspModel, trigger: PoisonTrigger, observations: Iterable[Obs
 def _at(mask: np.ndarray, r: int, c: int) -> bool:
     return 0 <= r < mask.shape[0] and 0 <= c < mask.shape[1] and bool(mask[r, c])
 
-
-__all__ = ["SETTINGS", "physical_trigger", "run_setting", "pasted", "scene_specs", "replace"]
