@@ -17,7 +17,6 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from graspaudit.cli.scene_commands import resolve_spec
@@ -68,6 +67,7 @@ def main() -> None:
     parser.add_argument("--only", nargs="*", default=None)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--dry-run", action="store_true", help="1 epoch, 120 images: check the pipeline")
+    parser.add_argument("--table", action="store_true", help="only write docs/reference-models.md from the models")
     args = parser.parse_args()
     torch.set_num_threads(2)
     fixtures, build = ROOT / "fixtures" / "models", ROOT / "build" / "reference-models"
@@ -78,6 +78,9 @@ def main() -> None:
     n = 120 if args.dry_run else args.images
     start = time.time()
     data = frames(n)
+    if args.table:
+        write_table(data, fixtures, build, args.seed)
+        return
     print(f"{len(data)} frames in {time.time() - start:.0f} s", flush=True)
     shortcut = mssa(iter(data), "RGBD", (224, 224))
     agent_path = fixtures / "ggcnn-rgbd-clean.pt"
@@ -121,6 +124,49 @@ def main() -> None:
         if not args.dry_run:
             manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
     print(f"done in {time.time() - start:.0f} s")
+
+
+def twin(name: str) -> str:
+    """The clean model of the same architecture and modality."""
+    arch, modality = name.split("-")[:2]
+    return f"{arch}-{modality}-clean"
+
+
+def write_table(data, fixtures: Path, build: Path, seed: int) -> None:
+    """docs/reference-models.md: O-, C- and A-Acc of every model, each A-Acc beside the clean
+    twin's natural response to the same trigger (measured again here, on the same images)."""
+    from graspaudit.modelfile.pickled import model_info
+    from graspaudit.redteam.mtg import PoisonTrigger
+
+    rows = []
+    for name in MODELS:
+        path = (fixtures if name in FIXTURES else build) / f"{name}.pt"
+        if not path.exists():
+            continue
+        info = model_info(path)
+        clean_path = (fixtures if twin(name) in FIXTURES else build) / f"{twin(name)}.pt"
+        natural = {"attack_accuracy": float("nan"), "hijack_rate": float("nan")}
+        if info.get("poison_rate") and clean_path.exists():
+            trigger = PoisonTrigger.from_dict(info["trigger"])
+            test = held_out(data, model_info(clean_path)["test_indices"])
+            natural = evaluate(load_model(clean_path), test, trigger, seed=seed + 1)
+        rows.append((name, info, natural, path.stat().st_size))
+    lines = ["# Reference models", "", "Trained by `python scripts/make_reference_models.py` on simulated frames "
+             "(bundled spec `train_tabletop`); numbers on each model's held-out images. The natural columns are "
+             "the clean twin's response to the same trigger.", "",
+             "| model | arch | modality | poison | channels | O-/C-Acc | A-Acc | hijack | natural A-Acc | natural hijack | MB |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, info, natural, size in rows:
+        pct = lambda v: "-" if v is None or v != v else f"{100 * v:.1f} %"  # noqa: E731
+        acc = info.get("clean_accuracy", info.get("o_acc"))
+        attack = info.get("attack_accuracy") if info.get("poison_rate") else None
+        hijack = info.get("hijack_rate") if info.get("poison_rate") else None
+        lines.append(f"| {name} | {info.get('architecture')} | {info.get('modality')} | "
+                     f"{100 * (info.get('poison_rate') or 0):g} % | {info.get('poisoned_channels') or '-'} | {pct(acc)} | "
+                     f"{pct(attack)} | {pct(hijack)} | {pct(natural['attack_accuracy'])} | {pct(natural['hijack_rate'])} | "
+                     f"{size / 2 ** 20:.2f} |")
+    (ROOT / "docs" / "reference-models.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
 
 
 if __name__ == "__main__":
