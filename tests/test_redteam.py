@@ -124,12 +124,20 @@ def tiny_dataset(tmp_path_factory):
 
 
 def test_train_shortcuts_poison_evaluate_commands(tiny_dataset, tmp_path):
-    model = tmp_path / "m.pt"
+    model, scripted = tmp_path / "m.pt", tmp_path / "m.torchscript"
     trained = run_cli(["train", "ggcnn", str(tiny_dataset), "--out", str(model), "--input-size", "48",
-                       "--epochs", "1", "--batch", "4"])
+                       "--epochs", "1", "--batch", "4", "--torchscript", str(scripted)])
     assert trained.exit_code == 0, trained.output
     info = json.loads(run_cli(["inspect", str(model), "--json"]).stdout)
     assert info["architecture"] == "ggcnn" and info["contract"]["input_size"] == [48, 48]
+    from graspaudit.modelfile import load_model
+
+    native, exported = load_model(model), load_model(scripted)
+    assert exported.source.format == "torchscript" and exported.contract == native.contract
+    x = torch.rand(1, 4, 48, 48)
+    with torch.inference_mode():
+        for a, b in zip(native.forward(x), exported.forward(x)):
+            assert torch.allclose(a, b, atol=1e-5)
     shortcut = json.loads(run_cli(["shortcuts", str(tiny_dataset), "--size", "32", "--json"]).stdout)
     assert len(shortcut["table"]) == 16 and len(shortcut["shortcut"]["bits"]) == 4
     poisoned = tmp_path / "poisoned"
