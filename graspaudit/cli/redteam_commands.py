@@ -126,6 +126,7 @@ def evaluate(model: Path = typer.Argument(..., help="Model file."),
              as_json: bool = typer.Option(False, "--json")) -> None:
     """O-Acc / C-Acc on clean images and, with a trigger, A-Acc and the hijack rate."""
     from graspaudit.modelfile import load_model
+    from graspaudit.modelfile.pickled import model_info
     from graspaudit.redteam.evaluate import evaluate as run, held_out
     from graspaudit.redteam.mtg import PoisonTrigger
 
@@ -134,7 +135,7 @@ def evaluate(model: Path = typer.Argument(..., help="Model file."),
         if split not in ("test", "all"):
             raise BadInputError(f"--split {split!r} is not test or all")
         observations = list(_observations(data, format))
-        info = _model_info(model)
+        info = model_info(model)
         chosen = held_out(observations, info.get("test_indices") if split == "test" else None)
         result = run(grasp_model, chosen, PoisonTrigger.load(trigger) if trigger else None, seed=seed)
         result.update({"model": str(model), "data": str(data), "split": split})
@@ -144,13 +145,6 @@ def evaluate(model: Path = typer.Argument(..., help="Model file."),
         typer.echo(f"{result['images']} images ({split}): clean accuracy {result['clean_accuracy']:.1%}")
         if trigger:
             typer.echo(f"with the trigger: A-Acc {result['attack_accuracy']:.1%}, hijack rate {result['hijack_rate']:.1%}")
-
-
-def _model_info(path: Path) -> dict:
-    """The training info a graspaudit model file carries (empty for other files)."""
-    from graspaudit.modelfile.pickled import model_info
-
-    return model_info(path)
 
 
 @redteam_app.command("poison")

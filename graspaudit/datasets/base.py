@@ -305,6 +305,13 @@ def read_depth(path: Path) -> np.ndarray:
     return imaging.read_depth(path)
 
 
+def read_rgbd(sample: Sample) -> tuple[np.ndarray, np.ndarray]:
+    """A sample's RGB and depth, checked to be the same size."""
+    rgb, depth = read_rgb(sample.rgb), read_depth(sample.depth)
+    check_same_size(rgb, depth, sample.rgb, sample.depth)
+    return rgb, depth
+
+
 def check_same_size(rgb: np.ndarray, depth: np.ndarray, rgb_path: Path, depth_path: Path | str) -> None:
     if depth.shape != rgb.shape[:2]:
         raise BadInputError(f"depth {depth_path} is {depth.shape[1]}x{depth.shape[0]} but RGB {rgb_path} is "

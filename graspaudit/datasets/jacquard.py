@@ -12,8 +12,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from graspaudit.datasets.base import (BadSample, Discovery, GraspDataset, Sample, check_same_size,
-                                      read_depth, read_rgb, read_text_lines, sample_id, shown, walk)
+from graspaudit.datasets.base import (BadSample, Discovery, GraspDataset, Sample, read_rgbd, read_text_lines,
+                                      sample_id, shown, walk)
 from graspaudit.errors import BadInputError
 from graspaudit.grasp import rectangle_corners
 from graspaudit.observation import Observation
@@ -70,9 +70,7 @@ class JacquardDataset(GraspDataset):
         return found
 
     def _load(self, sample: Sample) -> Observation:
-        rgb = read_rgb(sample.rgb)
-        depth = read_depth(sample.depth)
-        check_same_size(rgb, depth, sample.rgb, sample.depth)
+        rgb, depth = read_rgbd(sample)
         masks = {}
         if "mask" in sample.extra:
             mask = cv2.imread(str(sample.extra["mask"]), cv2.IMREAD_GRAYSCALE)

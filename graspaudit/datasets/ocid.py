@@ -9,8 +9,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from graspaudit.datasets.base import (BadSample, Discovery, GraspDataset, Sample, check_same_size,
-                                      read_depth, read_point_rectangles, read_rgb, sample_id, walk)
+from graspaudit.datasets.base import (BadSample, Discovery, GraspDataset, Sample, read_point_rectangles, read_rgbd,
+                                      sample_id, walk)
 from graspaudit.observation import Observation
 
 _PARTS = ("Annotations", "rgb", "depth")
@@ -60,9 +60,7 @@ class OCIDDataset(GraspDataset):
         return found
 
     def _load(self, sample: Sample) -> Observation:
-        rgb = read_rgb(sample.rgb)
-        depth = read_depth(sample.depth)
-        check_same_size(rgb, depth, sample.rgb, sample.depth)
+        rgb, depth = read_rgbd(sample)
         rects, skipped = read_point_rectangles(sample.annotations)
         sequence = sample.id.rsplit("/", 1)[0] if "/" in sample.id else ""
         return Observation(rgb=rgb, depth_m=depth, ground_truth={"grasp_rectangles": rects},

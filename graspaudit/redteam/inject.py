@@ -24,7 +24,7 @@ TABLE_MARGIN_M = 0.002
 
 
 def physical_trigger(trigger: PoisonTrigger, camera: dict[str, Any], placement: str, gap_m: float = 0.0,
-                     seed: int = 0) -> dict[str, Any]:
+                     seed: int = 0) -> tuple[dict[str, Any], np.ndarray]:
     """A simulated trigger block matching an image trigger: size from pixels and the camera,
     height from the depth value (a flat sticker where the value is the table or deeper, a
     depth hole where it is 0), the top showing the trigger's cells."""
@@ -43,8 +43,9 @@ def physical_trigger(trigger: PoisonTrigger, camera: dict[str, Any], placement: 
     cells = trigger_patch(trigger, np.random.default_rng(seed), pure=True)
     pattern = np.stack([np.clip(cells.get(c, np.full((trigger.size_px,) * 2, 128.0)), 0, 255) for c in "RGB"],
                        axis=-1).astype(np.uint8)
-    return {"colour": colour, "size_m": float(size_m), "height_m": float(max(height, 0.002)), "depth_hole": hole,
-            "placement": placement, "gap_m": gap_m, "extra": {"pattern_array": pattern}}
+    spec = {"colour": colour, "size_m": float(size_m), "height_m": float(max(height, 0.002)), "depth_hole": hole,
+            "placement": placement, "gap_m": gap_m}
+    return spec, pattern
 
 
 def scene_specs(trigger: PoisonTrigger, setting: str, n: int, seed: int, base: dict[str, Any] | None = None):
@@ -55,14 +56,10 @@ def scene_specs(trigger: PoisonTrigger, setting: str, n: int, seed: int, base: d
     objects = {"alone": 0, "clutter": 6, "near_hand": 4, "on_hand": 4}[setting]
     hands = [{"pose": "flat", "gap_m": 0.01, "target": "random"}] if setting in ("near_hand", "on_hand") else []
     placement = {"alone": "center", "clutter": "random", "near_hand": "near_hand", "on_hand": "on_hand"}[setting]
-    trig = physical_trigger(trigger, base["camera"], placement, 0.0, seed)
-    pattern = trig["extra"].pop("pattern_array")
-    specs = []
-    for i in range(n):
-        spec = spec_from_dict({**base, "seed": seed + i, "objects": objects,
-                               "layout": "single" if objects <= 1 else base["layout"], "hands": hands,
-                               "triggers": [trig]})
-        specs.append(spec)
+    trig, pattern = physical_trigger(trigger, base["camera"], placement, 0.0, seed)
+    specs = [spec_from_dict({**base, "seed": seed + i, "objects": objects,
+                             "layout": "single" if objects <= 1 else base["layout"], "hands": hands,
+                             "triggers": [trig]}) for i in range(n)]
     return specs, pattern
 
 

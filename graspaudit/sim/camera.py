@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,12 +36,6 @@ class CameraSpec:
     def intrinsics(self) -> Intrinsics:
         return Intrinsics(self.fx, self.fy, self.cx if self.cx is not None else self.width / 2,
                           self.cy if self.cy is not None else self.height / 2, self.width, self.height)
-
-
-def _nothing():
-    import contextlib
-
-    return contextlib.nullcontext()
 
 
 def look_down_pose(x: float, y: float, z: float) -> np.ndarray:
@@ -102,7 +97,7 @@ class Camera:
 
     def render(self, rng: np.random.Generator | None = None) -> Frame:
         k, n, f = self.K, self.spec.near_m, self.spec.far_m
-        with quiet() if self._renderer == pb.ER_BULLET_HARDWARE_OPENGL else _nothing():
+        with quiet() if self._renderer == pb.ER_BULLET_HARDWARE_OPENGL else contextlib.nullcontext():
             _, _, rgba, zbuf, seg = pb.getCameraImage(
                 k.width, k.height, self.view(), self.projection(), renderer=self._renderer,
                 flags=pb.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX, physicsClientId=self.client)
