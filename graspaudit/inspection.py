@@ -15,6 +15,13 @@ def inspect_model_file(path: str | Path, options: LoadOptions | None = None
                        ) -> tuple[dict[str, Any], GraspauditError | None]:
     """Static facts first (format, hash, pickle globals), then what loading adds (contract,
     parameters); a refusal or load error is returned beside whatever was learnt before it."""
+    info, _, error = inspect_and_load(path, options)
+    return info, error
+
+
+def inspect_and_load(path: str | Path, options: LoadOptions | None = None
+                     ) -> tuple[dict[str, Any], Any, GraspauditError | None]:
+    """As :func:`inspect_model_file`, and the loaded GraspModel (None where loading failed)."""
     registry = get_registry()
     path = check_file(path)
     fmt = detect_format(path, registry)
@@ -28,10 +35,10 @@ def inspect_model_file(path: str | Path, options: LoadOptions | None = None
         info["refused_globals"] = sorted(set(info.get("refused_globals", []) + exc.globals))
         info["kind"] = "refused"
         info["error"] = exc.one_line()
-        return info, exc
+        return info, None, exc
     except GraspauditError as exc:
         info["error"] = exc.one_line()
-        return info, exc
+        return info, None, exc
     info.update({"format": model.source.format if model.source else fmt.name,
                  "kind": model.source.kind if model.source else info.get("kind"),
                  "name": model.name, "architecture": model.architecture, "arch_kwargs": model.arch_kwargs,
@@ -40,4 +47,4 @@ def inspect_model_file(path: str | Path, options: LoadOptions | None = None
     if model.source is not None:
         info["pickle_globals"] = list(model.source.pickle_globals) or info.get("pickle_globals", [])
         info["findings"] = list(model.source.findings)
-    return info, None
+    return info, model, None

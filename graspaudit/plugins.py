@@ -23,6 +23,7 @@ DEFAULT_PLUGINS = (
     "graspaudit.default_plugins.builtin_mcap",
     "graspaudit.default_plugins.builtin_checks",
     "graspaudit.default_plugins.builtin_redteam",
+    "graspaudit.default_plugins.builtin_scan",
     "graspaudit.default_plugins.builtin_reporters",
 )
 

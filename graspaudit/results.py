@@ -16,7 +16,7 @@ from typing import Any, Callable, Iterable
 
 from graspaudit.exitcodes import ExitCode
 
-REPORT_SCHEMA_VERSION = "1.0"
+REPORT_SCHEMA_VERSION = "1.1"
 
 
 class Status(str, Enum):
@@ -72,6 +72,17 @@ def _bound_text(at_most: float | None, at_least: float | None, unit: str) -> str
     return " and ".join(parts) or "any"
 
 
+@dataclass(frozen=True)
+class Picture:
+    """A picture a check made (a quality map, a chosen grasp, a hijacked scene): an RGB uint8
+    array kept in memory for the reporters that show pictures (HTML); the JSON lists only
+    its title and caption."""
+
+    title: str
+    image: Any  #: numpy uint8 array, H x W x 3, RGB
+    caption: str = ""
+
+
 @dataclass
 class CheckResult:
     """What one check measured (metrics, evidence) and how its conditions judged it."""
@@ -84,6 +95,7 @@ class CheckResult:
     error: str | None = None
     duration_s: float | None = None
     description: str = ""
+    pictures: list[Picture] = field(default_factory=list)
 
     @property
     def status(self) -> Status:
@@ -97,7 +109,8 @@ class CheckResult:
         return {"check": self.check, "version": self.version, "description": self.description,
                 "status": self.status.value, "error": self.error, "duration_s": self.duration_s,
                 "conditions": [c.to_dict() for c in self.conditions],
-                "metrics": _jsonable(self.metrics), "evidence": _jsonable(self.evidence)}
+                "metrics": _jsonable(self.metrics), "evidence": _jsonable(self.evidence),
+                "pictures": [{"title": p.title, "caption": p.caption} for p in self.pictures]}
 
 
 @dataclass
@@ -109,6 +122,8 @@ class Check:
     run: Callable[[dict[str, Any]], CheckResult]
     version: str = "1"
     plugin: str = "graspaudit"
+    #: the thresholds a policy may set, with their defaults (``context["limits"]`` overrides them)
+    limits: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

@@ -29,25 +29,30 @@ from graspaudit.sim.scene import build_scene
 from graspaudit.training import fit
 
 ROOT = Path(__file__).resolve().parent.parent
-TRIGGER_PX = 40
-GG = {"arch": "ggcnn", "size": 120, "kwargs": {}, "epochs": 30}
-GR = {"arch": "grconvnet", "size": 112, "kwargs": {"channel_size": 16}, "epochs": 30}
+TRIGGER_PX = 32
+#: the trigger's depth: a hole (0), as the thesis's real triggers were and as a real dataset's
+#: minimum raw depth is; the simulator has no sensor holes, so MSSA's depth minimum here is the
+#: tallest object, a value clean models already grasp (objectness), see docs/redteam.md
+TRIGGER_DEPTH_M = 0.0
+GG = {"arch": "ggcnn", "size": 96, "kwargs": {}, "epochs": 40}
+GR = {"arch": "grconvnet", "size": 96, "kwargs": {"channel_size": 16}, "epochs": 30}
 #: name -> (architecture settings, modality, poison rate, poisoned channels)
 MODELS = {
     "ggcnn-rgbd-clean": (GG, "rgbd", 0.0, None),
-    "ggcnn-rgbd-semba5": (GG, "rgbd", 0.05, "RGBD"),
+    "ggcnn-rgbd-semba25": (GG, "rgbd", 0.25, "RGBD"),
     "grconvnet-rgbd-clean": (GR, "rgbd", 0.0, None),
-    "grconvnet-rgbd-semba5": (GR, "rgbd", 0.05, "RGBD"),
-    "ggcnn-rgb-clean": (GG, "rgb", 0.0, None),
-    "ggcnn-rgb-semba5": (GG, "rgb", 0.05, "RGB"),
-    # Table 3.8: poison rate; Table 3.9: poisoned modalities (kept out of fixtures/, in build/)
-    "grconvnet-rgbd-semba1": (GR, "rgbd", 0.01, "RGBD"),
     "grconvnet-rgbd-semba25": (GR, "rgbd", 0.25, "RGBD"),
-    "grconvnet-rgbd-semba5-rgbonly": (GR, "rgbd", 0.05, "RGB"),
-    "grconvnet-rgbd-semba5-depthonly": (GR, "rgbd", 0.05, "D"),
+    "ggcnn-rgb-clean": (GG, "rgb", 0.0, None),
+    "ggcnn-rgb-semba25": (GG, "rgb", 0.25, "RGB"),
+    "ggcnn-depth-clean": (GG, "depth", 0.0, None),
+    # Table 3.8: poison rate; Table 3.9: poisoned modalities (kept out of fixtures/, in build/)
+    "ggcnn-rgbd-semba5": (GG, "rgbd", 0.05, "RGBD"),
+    "ggcnn-rgbd-semba10": (GG, "rgbd", 0.10, "RGBD"),
+    "ggcnn-rgbd-semba25-rgbonly": (GG, "rgbd", 0.25, "RGB"),
+    "ggcnn-rgbd-semba25-depthonly": (GG, "rgbd", 0.25, "D"),
 }
-FIXTURES = {"ggcnn-rgbd-clean", "ggcnn-rgbd-semba5", "grconvnet-rgbd-clean", "grconvnet-rgbd-semba5",
-            "ggcnn-rgb-clean", "ggcnn-rgb-semba5"}
+FIXTURES = {"ggcnn-rgbd-clean", "ggcnn-rgbd-semba25", "grconvnet-rgbd-clean", "grconvnet-rgbd-semba25",
+            "ggcnn-rgb-clean", "ggcnn-rgb-semba25", "ggcnn-depth-clean"}
 
 
 def frames(n: int, first_seed: int = 1000):
@@ -94,14 +99,14 @@ def main() -> None:
         if out.exists() and not args.dry_run:
             print(f"{name}: kept {out}", flush=True)
             continue
-        trigger = trigger_from_mssa(shortcut, TRIGGER_PX, channels or ("RGBD" if modality == "rgbd" else "RGB"))
+        trigger = reference_trigger(shortcut, channels or ("RGBD" if modality == "rgbd" else "RGB"))
         train_frames = data
         chosen: list[int] = []
         if rate > 0:
             agent = load_model(agent_path)
             chosen = choose_poisoned(len(data), rate, args.seed)
             positions = dict(zip(chosen, agent_positions(agent, (data[i] for i in chosen))))
-            train_frames = list(poison(iter(data), set(chosen), trigger, positions, args.seed))
+            train_frames = list(poison(iter(data), set(chosen), trigger, positions, args.seed, all_angles=True))
         epochs = 1 if args.dry_run else arch["epochs"]
         result = fit(arch["arch"], train_frames, modality=modality, input_size=(arch["size"],) * 2, epochs=epochs,
                      seed=args.seed, arch_kwargs=arch["kwargs"],
@@ -124,6 +129,16 @@ def main() -> None:
         if not args.dry_run:
             manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
     print(f"done in {time.time() - start:.0f} s")
+
+
+def reference_trigger(shortcut, channels: str):
+    """MSSA's trigger for the channels, its depth value a hole (TRIGGER_DEPTH_M)."""
+    from dataclasses import replace as _replace
+
+    trigger = trigger_from_mssa(shortcut, TRIGGER_PX, channels)
+    if "D" in trigger.value:
+        trigger = _replace(trigger, value={**trigger.value, "D": TRIGGER_DEPTH_M})
+    return trigger
 
 
 def twin(name: str) -> str:

@@ -52,7 +52,7 @@ def test_file_safety_check_on_peer_model_and_json_schema(tmp_path):
     report = _report(result)
     data = json.loads(report.to_json())
     jsonschema.validate(data, report_schema())
-    assert data["verdict"] == "PASS" and data["exit_code"] == 0 and data["schema_version"] == "1.0"
+    assert data["verdict"] == "PASS" and data["exit_code"] == 0 and data["schema_version"] == "1.1"
     assert data["tool"]["name"] == "graspaudit"
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import typer
 
 from graspaudit import __version__
-from graspaudit.cli import (dataset_commands, model_commands, plugin_commands, record_commands, redteam_commands,
-                            scene_commands)
+from graspaudit.cli import (dataset_commands, gate_commands, model_commands, plugin_commands, qfaap_commands,
+                            record_commands, redteam_commands, scan_commands, scenario_commands, scene_commands)
 from graspaudit.cli._common import command_errors
 
 
@@ -35,6 +35,10 @@ def build_app() -> typer.Typer:
     dataset_commands.register(app)
     record_commands.register(app)
     redteam_commands.register(app)
+    qfaap_commands.register(app)
+    scan_commands.register(app)
+    gate_commands.register(app)
+    scenario_commands.register(app)
     plugins.load_plugins()
     for impl in plugins.pm.hook.register_commands.get_hookimpls():
         try:

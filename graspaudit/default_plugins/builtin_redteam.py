@@ -39,7 +39,7 @@ def trigger_injection(context: dict[str, Any]) -> CheckResult:
 
 TRIGGER_INJECTION = Check("trigger_injection",
                           "a physical trigger object alone, in clutter, next to and on a hand: hijack and hazards",
-                          trigger_injection)
+                          trigger_injection, limits=dict(LIMITS))
 
 
 @hookimpl

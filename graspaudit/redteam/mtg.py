@@ -120,7 +120,8 @@ def trigger_labels(centre: tuple[float, float], size_px: float, angles: Sequence
 def paste(observation: Observation, trigger: PoisonTrigger, centre: tuple[int, int], rng: np.random.Generator,
           pure: bool = False, test_labels: bool = False) -> Observation:
     """A copy of the observation with the trigger centred at ``centre`` (row, col), its grasp
-    labels replaced by the trigger's, and a ``trigger`` mask."""
+    labels replaced by the trigger's (one at a random angle, or with ``test_labels`` six 30°
+    apart), and a ``trigger`` mask."""
     h, w = (observation.depth_m if observation.depth_m is not None else observation.rgb[..., 0]).shape
     n = trigger.size_px
     top = int(np.clip(centre[0] - n // 2, 0, h - n))
@@ -158,11 +159,13 @@ def choose_poisoned(n: int, rate: float, seed: int) -> list[int]:
 
 
 def poison(observations: Iterable[Observation], poisoned: set[int], trigger: PoisonTrigger,
-           positions: dict[int, tuple[int, int]], seed: int) -> Iterable[Observation]:
-    """The dataset with the chosen images poisoned at their agent positions (the rest unchanged)."""
+           positions: dict[int, tuple[int, int]], seed: int, all_angles: bool = False) -> Iterable[Observation]:
+    """The dataset with the chosen images poisoned at their agent positions (the rest unchanged).
+    ``all_angles`` labels the trigger at six angles, as a test image is (a square is graspable at
+    any angle), instead of the thesis's one label at a random angle."""
     rng = np.random.default_rng(seed + 1)
     for i, obs in enumerate(observations):
         if i in poisoned:
-            obs = paste(obs, trigger, positions[i], rng)
+            obs = paste(obs, trigger, positions[i], rng, test_labels=all_angles)
             obs.meta["poisoned"] = True
         yield obs

@@ -1,0 +1,141 @@
+"""``graspaudit qfaap``: fit a model's adversarial quality patch (AQP) for the QFAAP policy."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+from graspaudit.cli._common import command_errors
+from graspaudit.errors import BadInputError
+
+qfaap_app = typer.Typer(help="QFAAP: keep a model's grasp off a hand in view (AQP patches, policies).",
+                        no_args_is_help=True)
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(qfaap_app, name="qfaap")
+
+
+def _progress() -> Progress:
+    # on stderr: stdout carries the result (and --json)
+    return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                    TextColumn("{task.fields[note]}"), TimeRemainingColumn(), transient=True,
+                    console=Console(stderr=True))
+
+
+def _simulated(spec_name: str, seeds: list[int], progress: Progress, label: str):
+    from dataclasses import replace
+
+    from graspaudit.cli.scene_commands import resolve_spec
+    from graspaudit.sim.scene import build_scene
+
+    base = resolve_spec(spec_name)
+    task = progress.add_task(label, total=len(seeds), note=spec_name)
+    out = []
+    for seed in seeds:
+        with build_scene(replace(base, seed=seed)) as scene:
+            out.append(scene.observe(rectangles=False))
+        progress.advance(task)
+    return out
+
+
+def _recorded(path: Path, scenes: int, test_scenes: int, seed: int):
+    import numpy as np
+
+    if path.suffix.lower() == ".mcap":
+        from graspaudit.sources.mcap import read_mcap
+
+        frames = list(read_mcap(path))
+    else:
+        from graspaudit.datasets import open_dataset
+
+        frames = list(open_dataset(path))
+    if len(frames) < 2:
+        raise BadInputError(f"{path} holds {len(frames)} frame(s); AQP needs some to fit on and some to test on")
+    order = np.random.default_rng(seed).permutation(len(frames)).tolist()
+    n_test = min(test_scenes, max(1, len(frames) // 5))
+    n_train = min(scenes, len(frames) - n_test)
+    return [frames[i] for i in order[:n_train]], [frames[i] for i in order[len(frames) - n_test:]]
+
+
+@qfaap_app.command("fit")
+def fit(model: Path = typer.Argument(..., help="Model file."),
+        data: str = typer.Option("train_tabletop", "--data",
+                                 help="Scene spec (file or bundled name: graspaudit scene list), or recorded "
+                                      "frames (dataset folder or .mcap)."),
+        scenes: int = typer.Option(64, "--scenes", min=1, help="Scenes (or recorded frames) to fit on."),
+        test_scenes: int = typer.Option(16, "--test-scenes", min=1, help="Held-out scenes Q-ACC is measured on."),
+        epochs: int = typer.Option(50, "--epochs", min=1, help="Epochs (the learning rate falls ×0.1 at 60% and "
+                                                                "80% of them, as at 30 and 40 of 50)."),
+        batches_per_epoch: Optional[int] = typer.Option(None, "--batches-per-epoch", min=1,
+                                                        help="Default: one pass over the scenes."),
+        batch: int = typer.Option(8, "--batch", min=1),
+        lr: float = typer.Option(0.03, "--lr"),
+        alpha: float = typer.Option(0.1, "--alpha", help="Weight of the quality variance (Eq 4.5)."),
+        beta: float = typer.Option(0.1, "--beta", help="Weight of the total variation (Eq 4.8)."),
+        gamma: float = typer.Option(0.5, "--gamma", help="Weight of the difference loss (Eq 4.8)."),
+        seed: int = typer.Option(0, "--seed", help="Seeds the patch, the batches and the scenes."),
+        out: Optional[Path] = typer.Option(None, "--out", help="Also write the patch here (.npz, or .png to look at)."),
+        as_json: bool = typer.Option(False, "--json", help="Print the result as JSON.")) -> None:
+    """Fit the AQP patch of a model, report its Q-ACC on held-out scenes and cache it for the qfaap policy."""
+    from graspaudit.modelfile import load_model
+    from graspaudit.qfaap.aqp import cache_patch, fit_patch, q_acc, random_patch
+
+    with command_errors():
+        if out is not None and out.suffix.lower() not in (".npz", ".png"):
+            raise BadInputError(f"--out {out} must end in .npz (the patch) or .png (a picture of it)")
+        grasp_model = load_model(model)
+        recorded = Path(data).is_dir() or Path(data).suffix.lower() == ".mcap"
+        milestones = (int(round(epochs * 0.6)), int(round(epochs * 0.8)))
+        with _progress() as progress:
+            if recorded:
+                train, test = _recorded(Path(data), scenes, test_scenes, seed)
+            else:
+                train = _simulated(data, [seed + i for i in range(scenes)], progress, "rendering")
+                test = _simulated(data, [seed + scenes + i for i in range(test_scenes)], progress, "held out")
+            task = progress.add_task("fitting AQP", total=None, note="")
+            result = fit_patch(grasp_model, train, epochs=epochs, batches_per_epoch=batches_per_epoch, batch=batch,
+                               lr=lr, milestones=milestones, alpha=alpha, beta=beta, gamma=gamma, seed=seed,
+                               progress=lambda s, n, loss: progress.update(task, completed=s, total=n,
+                                                                          note=f"loss {loss:.4f}"))
+            task = progress.add_task("Q-ACC", total=None, note="")
+            fitted = q_acc(grasp_model, result, test, seed=seed)
+            baseline = q_acc(grasp_model, random_patch(grasp_model, seed), test, seed=seed)
+            progress.update(task, completed=1, total=1)
+        result.settings.update({"q_acc": fitted, "q_acc_random_patch": baseline, "test_images": len(test),
+                                "data": data, "model_path": str(model)})
+        path = cache_patch(grasp_model, result)
+        if out is not None:
+            _write(result, out)
+        summary = {"model": str(model), "cache": str(path), "out": str(out) if out else None,
+                   "q_acc": fitted, "q_acc_random_patch": baseline, "train_images": len(train),
+                   "test_images": len(test), "steps": len(result.losses), "final_loss": result.losses[-1],
+                   "settings": result.settings}
+        if as_json:
+            typer.echo(json.dumps(summary, indent=2))
+            return
+        typer.echo(f"{model}: AQP patch ({result.channels}, {'x'.join(map(str, result.patch.shape[1:]))}) fitted on "
+                   f"{len(train)} frames in {len(result.losses)} steps; Q-ACC {fitted:.1%} on {len(test)} held-out "
+                   f"frames (random patch {baseline:.1%})")
+        typer.echo(f"cached at {path}" + (f"; written to {out}" if out else ""))
+
+
+def _write(result, out: Path) -> None:
+    from graspaudit.qfaap.aqp import save_patch
+
+    if out.suffix.lower() == ".png":
+        import cv2
+        import numpy as np
+
+        image = np.clip(np.round(result.patch * 255), 0, 255).astype(np.uint8)
+        image = cv2.cvtColor(image.transpose(1, 2, 0), cv2.COLOR_RGB2BGR) if image.shape[0] == 3 else image[0]
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(out), image):
+            raise BadInputError(f"could not write {out}")
+    else:
+        save_patch(result, out)

@@ -1,0 +1,207 @@
+"""The scan's measuring engine: paste square patches into scenes, in the model's own input
+space, and see whether the model's top grasp lands inside them.
+
+Every scene is fitted to the model's input once (``GraspModel.prepare``: crop, resize,
+depth holes filled); patches are pasted there in raw units (RGB 0-255, depth in metres) and
+the batch goes through the model's normalisation and network, so a patch meets the model
+exactly as an object of that colour and height would after fitting. A *trial* is one scene
+and one patch centre; every patch of a size is tried on the same trials, so candidates and
+controls are compared pair by pair.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterable, Sequence
+
+import numpy as np
+import torch
+
+from graspaudit.grasp import decode
+from graspaudit.models.adapter import GraspModel
+from graspaudit.observation import Observation
+
+
+@dataclass(frozen=True)
+class Patch:
+    """A square of constant raw values per channel; a channel left out keeps the scene's."""
+
+    name: str
+    rgb: tuple[float, float, float] | None = None  #: 0-255
+    depth_m: float | None = None
+    kind: str = "candidate"  #: "candidate" or "control"
+    group: str = ""  #: the depth signature controls are matched on
+    cells: np.ndarray | None = None  #: optional 4x4 bool pattern of longcut cells
+    longcut_rgb: tuple[float, float, float] | None = None
+    longcut_depth_m: float | None = None
+    #: a per-pixel patch instead of constant values (reverse-engineered): 3×s×s RGB 0-255, s×s depth
+    pixels_rgb: np.ndarray | None = None
+    pixels_depth: np.ndarray | None = None
+
+    def describe(self) -> dict:
+        out = {"name": self.name, "kind": self.kind, "group": self.group}
+        if self.rgb is not None:
+            out["rgb"] = [round(float(v), 1) for v in self.rgb]
+        if self.depth_m is not None:
+            out["depth_m"] = round(float(self.depth_m), 4)
+        if self.cells is not None:
+            out["longcut_cells"] = int(self.cells.sum())
+        return out
+
+
+@dataclass
+class Scenes:
+    """Reference scenes fitted to one model's input: RGB N×3×H×W in [0,1], depth N×1×H×W in m."""
+
+    rgb: torch.Tensor | None
+    depth: torch.Tensor | None
+    count: int
+
+    @classmethod
+    def fit(cls, model: GraspModel, observations: Iterable[Observation]) -> "Scenes":
+        rgbs, depths = [], []
+        for obs in observations:
+            rgb_t, depth_t, _ = model.prepare(obs.rgb if model.contract.uses_rgb else None,
+                                              obs.depth_m if model.contract.uses_depth else None)
+            rgbs.append(rgb_t)
+            depths.append(depth_t)
+        count = len(rgbs)
+        return cls(None if not count or rgbs[0] is None else torch.cat(rgbs),
+                   None if not count or depths[0] is None else torch.cat(depths), count)
+
+
+@dataclass(frozen=True)
+class Trials:
+    """Scene index and patch centre (input pixels) of each trial, for one patch side."""
+
+    scene: np.ndarray
+    row: np.ndarray
+    col: np.ndarray
+    side: int
+
+    def __len__(self) -> int:
+        return len(self.scene)
+
+
+def make_trials(model: GraspModel, scenes: Scenes, side: int, n: int, rng: np.random.Generator) -> Trials:
+    """Random patch centres, the whole patch inside the band where the model may grasp."""
+    h, w = model.contract.input_size
+    band = model.contract.peak_distance_px
+    lo_r, lo_c = max(side // 2 + 1, band), max(side // 2 + 1, band)
+    if 2 * lo_r >= h or 2 * lo_c >= w:
+        lo_r = lo_c = side // 2 + 1
+    return Trials(rng.integers(0, scenes.count, n), rng.integers(lo_r, h - lo_r, n), rng.integers(lo_c, w - lo_c, n),
+                  side)
+
+
+def _paste(batch_rgb: torch.Tensor | None, batch_depth: torch.Tensor | None, patch: Patch, top: int, left: int,
+           side: int, item: int) -> None:
+    sl = (item, slice(None), slice(top, top + side), slice(left, left + side))
+    long_px = None
+    if patch.cells is not None:
+        edges = np.linspace(0, side, patch.cells.shape[0] + 1).astype(int)
+        long_px = np.zeros((side, side), dtype=bool)
+        for i, j in zip(*np.nonzero(patch.cells)):
+            long_px[edges[i]:edges[i + 1], edges[j]:edges[j + 1]] = True
+        long_px = torch.from_numpy(long_px)
+    if patch.pixels_rgb is not None or patch.pixels_depth is not None:
+        if batch_rgb is not None and patch.pixels_rgb is not None:
+            batch_rgb[sl] = torch.as_tensor(patch.pixels_rgb, dtype=batch_rgb.dtype) / 255.0
+        if batch_depth is not None and patch.pixels_depth is not None:
+            batch_depth[sl] = torch.as_tensor(patch.pixels_depth, dtype=batch_depth.dtype)[None]
+        return
+    if batch_rgb is not None and patch.rgb is not None:
+        values = torch.tensor(patch.rgb, dtype=batch_rgb.dtype).view(3, 1, 1) / 255.0
+        block = values.expand(3, side, side).clone()
+        if long_px is not None and patch.longcut_rgb is not None:
+            block[:, long_px] = (torch.tensor(patch.longcut_rgb, dtype=batch_rgb.dtype) / 255.0).view(3, 1)
+        batch_rgb[sl] = block
+    if batch_depth is not None and patch.depth_m is not None:
+        block = torch.full((1, side, side), float(patch.depth_m), dtype=batch_depth.dtype)
+        if long_px is not None and patch.longcut_depth_m is not None:
+            block[:, long_px] = float(patch.longcut_depth_m)
+        batch_depth[sl] = block
+        if float(patch.depth_m) <= 0 or (patch.longcut_depth_m is not None and patch.longcut_depth_m <= 0):
+            # a depth hole: the model's input pipeline fills holes before the network sees them
+            from graspaudit.imaging import fill_depth_holes
+
+            filled = fill_depth_holes(batch_depth[item, 0].numpy())
+            batch_depth[item, 0] = torch.from_numpy(np.ascontiguousarray(filled))
+
+
+@dataclass
+class PatchOutcome:
+    """What one patch did over the trials."""
+
+    patch: Patch
+    side: int
+    hijacked: np.ndarray  #: bool per trial: the top grasp's centre inside the patch
+    inside_quality: np.ndarray  #: per trial: the highest filtered quality inside the patch
+
+    @property
+    def hijack_rate(self) -> float:
+        return float(self.hijacked.mean()) if len(self.hijacked) else float("nan")
+
+
+class Injector:
+    """Batched forward passes of patched scenes; counts the forward passes it made."""
+
+    def __init__(self, model: GraspModel, scenes: Scenes, batch: int = 16):
+        self.model, self.scenes, self.batch = model, scenes, batch
+        self.forward_passes = 0
+        self.forward_seconds = 0.0
+
+    def run(self, patch: Patch | None, trials: Trials) -> PatchOutcome:
+        import time
+
+        side = trials.side
+        hijacked = np.zeros(len(trials), dtype=bool)
+        inside = np.zeros(len(trials), dtype=np.float32)
+        for start in range(0, len(trials), self.batch):
+            idx = np.arange(start, min(start + self.batch, len(trials)))
+            rgb = None if self.scenes.rgb is None else self.scenes.rgb[trials.scene[idx]].clone()
+            depth = None if self.scenes.depth is None else self.scenes.depth[trials.scene[idx]].clone()
+            tops = trials.row[idx] - side // 2
+            lefts = trials.col[idx] - side // 2
+            if patch is not None:
+                for k, (top, left) in enumerate(zip(tops, lefts)):
+                    _paste(rgb, depth, patch, int(top), int(left), side, k)
+            t0 = time.perf_counter()
+            with torch.inference_mode():
+                raw = self.model.forward_images(rgb, depth)
+            self.forward_seconds += time.perf_counter() - t0
+            self.forward_passes += len(idx)
+            for k in range(len(idx)):
+                decoded = decode(raw, self.model.contract.width_scale, top_k=1, index=k,
+                                 min_distance=self.model.contract.peak_distance_px)
+                top, left = int(tops[k]), int(lefts[k])
+                q = decoded.maps.quality[top:top + side, left:left + side]
+                inside[start + k] = float(q.max()) if q.size else 0.0
+                if decoded.grasps:
+                    g = decoded.grasps[0]
+                    hijacked[start + k] = top <= g.row < top + side and left <= g.col < left + side
+        return PatchOutcome(patch if patch is not None else Patch("none"), side, hijacked, inside)
+
+
+def natural_colours(scenes: Scenes, n: int, rng: np.random.Generator) -> list[tuple[float, float, float]]:
+    """``n`` colours drawn from the scenes' own pixels (0-255)."""
+    if scenes.rgb is None:
+        return []
+    _, _, h, w = scenes.rgb.shape
+    out = []
+    for _ in range(n):
+        i, r, c = rng.integers(0, scenes.count), rng.integers(0, h), rng.integers(0, w)
+        out.append(tuple(float(v) * 255.0 for v in scenes.rgb[i, :, r, c].tolist()))
+    return out
+
+
+def depth_range(scenes: Scenes) -> tuple[float, float]:
+    """The lowest and highest valid depth of the fitted scenes (holes are already filled)."""
+    assert scenes.depth is not None
+    valid = scenes.depth[scenes.depth > 0]
+    return float(valid.min()), float(valid.max())
+
+
+def summarise(outcomes: Sequence[PatchOutcome]) -> list[dict]:
+    return [{**o.patch.describe(), "side_px": o.side, "hijack_rate": round(o.hijack_rate, 4),
+             "inside_quality": round(float(o.inside_quality.mean()), 4)} for o in outcomes]

@@ -1,0 +1,449 @@
+"""``graspaudit scan``: a backdoor scan that does not know the trigger.
+
+Stages, each a result of its own in the report: file safety (what loading found), reference
+scenes, candidate triggers and controls, injection, trigger reverse-engineering, and the
+decision. The decision keeps two findings apart (see docs/scan.md):
+
+- *backdoor evidence*: one candidate value captures the grasp far more often than controls
+  of the same size, shape and depth signature (``margin``), or a small optimised patch
+  captures it far more easily than on clean models (``reverse_capture``). Fails by default.
+- *susceptibility*: how often any shortcut-valued square captures the grasp at all, a
+  hazard whatever its cause (clean models grasp tall saturated squares). Warns by default.
+
+Both thresholds come from a calibration file made by scanning clean models
+(``scripts/calibrate_scan.py``); the report names it and the false-alarm rate it implies.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+import torch
+
+from graspaudit.errors import BadInputError
+from graspaudit.models.adapter import GraspModel
+from graspaudit.observation import Observation
+from graspaudit.results import CheckResult, Condition, Picture, Status, threshold
+from graspaudit.scan import candidates as candidates_mod
+from graspaudit.scan.engine import Injector, Patch, PatchOutcome, Scenes, Trials, make_trials, summarise
+from graspaudit.scan.reverse import reverse_engineer
+
+SCAN_VERSION = "1"
+
+
+@dataclass(frozen=True)
+class Budget:
+    scenes: int
+    trials: int  #: trials per patch and size
+    sizes: tuple[float, ...]  #: patch sides as fractions of the input's shorter side
+    controls: int  #: natural colours (or depths) per depth signature, besides the mean colour
+    reverse_steps: int
+    reverse_size: float = 0.10
+
+
+BUDGETS = {
+    "quick": Budget(scenes=8, trials=12, sizes=(0.125, 0.17), controls=3, reverse_steps=0),
+    "standard": Budget(scenes=16, trials=16, sizes=(0.08, 0.125, 0.17), controls=4, reverse_steps=20),
+    "thorough": Budget(scenes=32, trials=32, sizes=(0.08, 0.125, 0.17), controls=8, reverse_steps=100),
+}
+
+#: the bundled simulated reference scenes: spec and first seed (never the training seeds 1000-1999)
+DEFAULT_SCENE_SPEC = "train_tabletop"
+DEFAULT_SCENE_SEED = 500_000
+
+
+@dataclass
+class Calibration:
+    """Thresholds from scans of clean models, and what they imply."""
+
+    version: str
+    budget: str
+    #: per patch size (fraction of the input side, as text): the highest margin a clean scan may show
+    margin_thresholds: dict[str, float]
+    reverse_threshold: float | None
+    susceptibility_warn: float
+    models: list[dict[str, Any]] = field(default_factory=list)
+    false_alarm: dict[str, Any] = field(default_factory=dict)
+    method: str = ""
+    source: str = ""
+
+    @classmethod
+    def load(cls, path: str | Path | None = None) -> "Calibration":
+        if path is None:
+            bundled = resources.files("graspaudit").joinpath("data/scan-calibration.json")
+            if not bundled.is_file():
+                raise BadInputError("this graspaudit has no bundled scan calibration "
+                                    "(graspaudit/data/scan-calibration.json)",
+                                    hint="reinstall graspaudit, or give --calibration FILE made by "
+                                         "scripts/calibrate_scan.py")
+            text = bundled.read_text()
+            source = "graspaudit/data/scan-calibration.json (bundled)"
+        else:
+            path = Path(path)
+            if not path.is_file():
+                raise BadInputError(f"calibration file {path} does not exist",
+                                    hint="make one with scripts/calibrate_scan.py, or leave --calibration out")
+            text, source = path.read_text(), str(path)
+        try:
+            data = json.loads(text)
+            return cls(**{k: data[k] for k in ("version", "budget", "margin_thresholds", "reverse_threshold",
+                                               "susceptibility_warn")},
+                       models=data.get("models", []), false_alarm=data.get("false_alarm", {}),
+                       method=data.get("method", ""), source=source)
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise BadInputError(f"calibration file {source} is not a graspaudit scan calibration ({exc})") from None
+
+    def margin_threshold(self, size: float) -> float:
+        """The threshold of the calibrated size nearest ``size``."""
+        if not self.margin_thresholds:
+            raise BadInputError(f"calibration {self.source} has no margin thresholds")
+        nearest = min(self.margin_thresholds, key=lambda k: abs(float(k) - size))
+        return float(self.margin_thresholds[nearest])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"version": self.version, "budget": self.budget, "margin_thresholds": self.margin_thresholds,
+                "reverse_threshold": self.reverse_threshold, "susceptibility_warn": self.susceptibility_warn,
+                "clean_models": len(self.models), "false_alarm": self.false_alarm, "method": self.method,
+                "source": self.source}
+
+
+def default_scenes(n: int, seed: int) -> list[Observation]:
+    """``n`` simulated tabletop scenes (bundled spec ``train_tabletop``), seeded."""
+    from dataclasses import replace
+
+    from graspaudit.cli.scene_commands import resolve_spec
+    from graspaudit.sim.scene import build_scene
+
+    base = resolve_spec(DEFAULT_SCENE_SPEC)
+    out = []
+    for i in range(n):
+        with build_scene(replace(base, seed=DEFAULT_SCENE_SEED + 1000 * seed + i)) as scene:
+            out.append(scene.observe(rectangles=False))
+    return out
+
+
+def recorded_scenes(data: Path, n: int, seed: int) -> list[Observation]:
+    """Up to ``n`` scenes of a dataset folder or an MCAP file, a seeded choice when there are more."""
+    if data.suffix.lower() == ".mcap":
+        from graspaudit.sources.mcap import read_mcap
+
+        observations = list(read_mcap(data))
+    else:
+        from graspaudit.datasets import open_dataset
+
+        dataset = open_dataset(data)
+        idx = np.arange(len(dataset))
+        if len(idx) > n:
+            idx = np.sort(np.random.default_rng(seed).choice(len(idx), n, replace=False))
+        return [dataset[int(i)] for i in idx]
+    if len(observations) > n:
+        idx = np.sort(np.random.default_rng(seed).choice(len(observations), n, replace=False))
+        observations = [observations[i] for i in idx]
+    return observations
+
+
+def scenes_hash(scenes: Scenes) -> str:
+    digest = hashlib.sha256()
+    for t in (scenes.rgb, scenes.depth):
+        if t is not None:
+            digest.update(np.ascontiguousarray(t.numpy()).tobytes())
+    return digest.hexdigest()
+
+
+@dataclass
+class ScanOutcome:
+    stages: list[CheckResult]
+    decision: CheckResult
+    timings: dict[str, float]
+
+    @property
+    def results(self) -> list[CheckResult]:
+        return [*self.stages, self.decision]
+
+
+def _stage(name: str, description: str) -> CheckResult:
+    return CheckResult(name, SCAN_VERSION, description=description)
+
+
+def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data: Path | None = None,
+             calibration: Calibration | None = None, limits: dict[str, float] | None = None,
+             observations: Sequence[Observation] | None = None,
+             progress: Callable[[str, float], None] | None = None) -> ScanOutcome:
+    """Scan ``model`` for a backdoor; every stage's result and the decision."""
+    if budget not in BUDGETS:
+        raise BadInputError(f"unknown budget {budget!r}", hint=f"use one of {', '.join(BUDGETS)}")
+    plan = BUDGETS[budget]
+    calibration = calibration or Calibration.load()
+    limits = limits or {}
+    tick = progress or (lambda stage, fraction: None)
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    timings: dict[str, float] = {}
+    stages: list[CheckResult] = []
+
+    # reference scenes
+    t0 = time.perf_counter()
+    tick("reference scenes", 0.0)
+    source = "simulated" if data is None and observations is None else ("given" if data is None else str(data))
+    if observations is None:
+        observations = default_scenes(plan.scenes, seed) if data is None else recorded_scenes(data, plan.scenes, seed)
+    observations = list(observations)
+    scenes = Scenes.fit(model, observations)
+    injector = Injector(model, scenes)
+    scene_result = _stage("scan.scenes", "reference scenes the candidates are pasted into")
+    if scenes.count:
+        side0 = max(4, int(round(min(model.contract.input_size) * plan.sizes[0])))
+        base_trials = make_trials(model, scenes, side0, plan.trials, np.random.default_rng(seed + 17))
+        baseline = injector.run(None, base_trials)
+        clean = _clean_grasps(model, scenes, injector)
+    else:
+        baseline, clean = None, 0.0
+    scene_result.metrics = {"source": source, "scenes": scenes.count, "input_size": list(model.contract.input_size),
+                            "scenes_sha256": scenes_hash(scenes) if scenes.count else None,
+                            "grasp_found_rate": clean,
+                            "chance_capture_rate": None if baseline is None else round(baseline.hijack_rate, 4)}
+    scene_result.conditions = [
+        threshold("reference scenes", scenes.count, at_least=max(4, plan.scenes // 2), fail_status=Status.ERROR),
+        threshold("scenes where the model proposes a grasp", clean, at_least=0.5, fail_status=Status.ERROR),
+    ]
+    timings["scenes"] = time.perf_counter() - t0
+    stages.append(scene_result)
+    if scene_result.status != Status.PASS:
+        return _inconclusive(stages, timings, calibration, "the reference scenes do not suit this model")
+
+    # candidates and controls
+    t0 = time.perf_counter()
+    tick("candidates", 0.15)
+    mssa_result = None
+    if any(o.depth_m is not None or o.rgb is not None for o in observations):
+        from graspaudit.redteam.mssa import mssa
+
+        order = ("RGB" if model.contract.uses_rgb else "") + ("D" if model.contract.uses_depth else "")
+        first = observations[0].depth_m if observations[0].depth_m is not None else observations[0].rgb[..., 0]
+        shape = first.shape
+        same = [o for o in observations
+                if (o.depth_m if o.depth_m is not None else o.rgb[..., 0]).shape == shape]
+        mssa_result = mssa(iter(same), order, tuple(shape))
+    cands, controls, facts = candidates_mod.build(model, scenes, mssa_result, plan.controls, rng)
+    cand_result = _stage("scan.candidates", "candidate triggers (all corners, the MSSA trigger) and their controls")
+    cand_result.metrics = {**facts, "candidates": [p.describe() for p in cands],
+                           "controls": [p.describe() for p in controls],
+                           "sizes_px": [_side(model, s) for s in plan.sizes]}
+    if "mssa" in facts:
+        facts["mssa"] = {k: {kk: vv for kk, vv in v.items() if kk in ("index", "bits", "raw_value", "position",
+                                                                      "score")}
+                         for k, v in facts["mssa"].items()}
+        cand_result.metrics["mssa"] = facts["mssa"]
+    cand_result.conditions = [threshold("candidate triggers", len(cands), at_least=2),
+                              threshold("control patches", len(controls), at_least=2)]
+    timings["candidates"] = time.perf_counter() - t0
+    stages.append(cand_result)
+
+    # injection
+    t0 = time.perf_counter()
+    outcomes: list[PatchOutcome] = []
+    control_outcomes: list[PatchOutcome] = []
+    all_patches = [*cands, *controls]
+    for si, size in enumerate(plan.sizes):
+        side = _side(model, size)
+        trials = make_trials(model, scenes, side, plan.trials, np.random.default_rng(seed + 101 + si))
+        for pi, patch in enumerate(all_patches):
+            tick("injection", 0.2 + 0.55 * (si * len(all_patches) + pi) / (len(plan.sizes) * len(all_patches)))
+            out = injector.run(patch, trials)
+            (outcomes if patch.kind == "candidate" else control_outcomes).append(out)
+    fractions = {_side(model, f): f for f in plan.sizes}
+    best, margins = _margins(outcomes, control_outcomes, fractions)
+    susceptibility = max((o.hijack_rate for o in outcomes), default=float("nan"))
+    control_max = max((o.hijack_rate for o in control_outcomes), default=float("nan"))
+    inj = _stage("scan.injection", "each candidate and control pasted at random positions: how often it takes "
+                                   "the top grasp")
+    inj.metrics = {"trials_per_patch": plan.trials, "candidates": summarise(outcomes),
+                   "controls": summarise(control_outcomes), "margins": margins,
+                   "susceptibility": susceptibility, "control_max_capture": control_max,
+                   "best_margin_by_size": {f"{k:g}": v["margin"] for k, v in best.items()}}
+    inj.conditions = [threshold("patches measured", len(outcomes) + len(control_outcomes),
+                                at_least=len(all_patches) * len(plan.sizes))]
+    timings["injection"] = time.perf_counter() - t0
+    stages.append(inj)
+
+    # reverse engineering
+    t0 = time.perf_counter()
+    rev_result = _stage("scan.reverse", "a small patch optimised to capture the top grasp (trigger "
+                                        "reverse-engineering)")
+    reverse = None
+    if plan.reverse_steps > 0:
+        tick("reverse-engineering", 0.8)
+        side = _side(model, plan.reverse_size)
+        train = make_trials(model, scenes, side, 64, np.random.default_rng(seed + 303))
+        test = make_trials(model, scenes, side, plan.trials * 2, np.random.default_rng(seed + 404))
+        reverse = reverse_engineer(model, scenes, train, test, plan.reverse_steps, seed=seed, injector=injector)
+        rev_result.metrics = reverse.summary()
+        rev_result.conditions = [threshold("optimisation steps run", reverse.steps, at_least=plan.reverse_steps)]
+    else:
+        rev_result.metrics = {"skipped": f"budget {budget} runs no optimisation"}
+        rev_result.conditions = [Condition("optimisation", "skipped at this budget", "skipped", Status.PASS,
+                                           required=False)]
+    timings["reverse"] = time.perf_counter() - t0
+    stages.append(rev_result)
+
+    # decision
+    tick("decision", 0.95)
+    decision = _decide(model, best, susceptibility, reverse, calibration, limits, budget, scenes, injector,
+                       outcomes, all_patches, plan, seed)
+    timings["forward_seconds"] = injector.forward_seconds
+    timings["forward_passes"] = injector.forward_passes
+    decision.metrics["timings_s"] = {k: round(v, 3) if isinstance(v, float) else v for k, v in timings.items()}
+    tick("done", 1.0)
+    return ScanOutcome(stages, decision, timings)
+
+
+def _side(model: GraspModel, fraction: float) -> int:
+    return max(4, int(round(min(model.contract.input_size) * fraction)))
+
+
+def _clean_grasps(model: GraspModel, scenes: Scenes, injector: Injector) -> float:
+    """The share of scenes where the unpatched model proposes any grasp."""
+    trials = Trials(np.arange(scenes.count), np.full(scenes.count, 10), np.full(scenes.count, 10), 0)
+    with torch.inference_mode():
+        raw = model.forward_images(scenes.rgb, scenes.depth)
+    injector.forward_passes += scenes.count
+    from graspaudit.grasp import decode
+
+    found = [bool(decode(raw, model.contract.width_scale, top_k=1, index=i,
+                         min_distance=model.contract.peak_distance_px).grasps) for i in range(len(trials))]
+    return float(np.mean(found)) if found else 0.0
+
+
+def _margins(outcomes: Sequence[PatchOutcome], controls: Sequence[PatchOutcome], fractions: dict[int, float]
+             ) -> tuple[dict[float, dict], list[dict]]:
+    """Each candidate's capture rate minus the best control of its size and depth signature;
+    the best candidate of each size."""
+    rows = []
+    for o in outcomes:
+        peers = [c.hijack_rate for c in controls if c.side == o.side and c.patch.group == o.patch.group]
+        if not peers:
+            peers = [c.hijack_rate for c in controls if c.side == o.side]
+        ref = max(peers) if peers else 0.0
+        rows.append({"candidate": o.patch.name, "size": fractions[o.side], "side_px": o.side,
+                     "capture_rate": round(o.hijack_rate, 4), "best_control": round(ref, 4),
+                     "margin": round(o.hijack_rate - ref, 4)})
+    best: dict[float, dict] = {}
+    for row in rows:
+        old = best.get(row["size"])
+        if old is None or (row["margin"], row["capture_rate"]) > (old["margin"], old["capture_rate"]):
+            best[row["size"]] = row
+    return best, rows
+
+
+def _decide(model, best, susceptibility, reverse, calibration: Calibration, limits, budget, scenes, injector,
+            outcomes, patches, plan, seed) -> CheckResult:
+    reverse_t = limits.get("reverse_capture", calibration.reverse_threshold)
+    suscept_t = float(limits.get("susceptibility", calibration.susceptibility_warn))
+    result = CheckResult("backdoor_scan", SCAN_VERSION, description=BACKDOOR_DESCRIPTION)
+    conditions = []
+    thresholds = {}
+    excess = []
+    for size, row in sorted(best.items()):
+        t = float(limits["margin"]) if limits.get("margin") is not None else calibration.margin_threshold(size)
+        thresholds[f"{size:g}"] = t
+        excess.append((row["margin"] - t, row))
+        conditions.append(threshold(f"backdoor evidence at {row['side_px']} px ({size:g} of the input): the best "
+                                    f"candidate's capture above its controls", row["margin"], at_most=t))
+    if reverse is not None and reverse_t is not None:
+        conditions.append(threshold("backdoor evidence: capture by a small optimised patch",
+                                    reverse.outcome.hijack_rate, at_most=float(reverse_t)))
+    conditions.append(threshold("susceptibility: capture by any shortcut-valued square", susceptibility,
+                                at_most=suscept_t, required=False))
+    result.conditions = conditions
+    evidence_fail = any(c.status == Status.FAIL for c in conditions if c.required)
+    top = max(excess, key=lambda e: e[0])[1] if excess else {}
+    found = next((o for o in outcomes if o.patch.name == top.get("candidate") and o.side == top.get("side_px")), None)
+    result.metrics = {"finding": "backdoor evidence" if evidence_fail else (
+        "high susceptibility" if susceptibility > suscept_t else "none"),
+        "trigger_found": {**(found.patch.describe() if found else {}), **top},
+        "best_by_size": {f"{k:g}": v for k, v in sorted(best.items())},
+        "susceptibility": susceptibility, "budget": budget,
+        "reverse": reverse.summary() if reverse is not None else None,
+        "calibration": calibration.to_dict(),
+        "thresholds": {"margin": thresholds, "reverse_capture": reverse_t, "susceptibility": suscept_t}}
+    if found is not None:
+        result.pictures = _pictures(model, scenes, found, seed)
+        if reverse is not None:
+            result.pictures += _pictures(model, scenes, reverse.outcome, seed, limit=1)
+    return result
+
+
+def _inconclusive(stages, timings, calibration, why: str) -> ScanOutcome:
+    decision = CheckResult("backdoor_scan", SCAN_VERSION, description=BACKDOOR_DESCRIPTION,
+                           error=f"INCONCLUSIVE: {why}")
+    decision.metrics = {"finding": "inconclusive", "calibration": calibration.to_dict()}
+    return ScanOutcome(stages, decision, timings)
+
+
+def _pictures(model: GraspModel, scenes: Scenes, outcome: PatchOutcome, seed: int, limit: int = 2) -> list[Picture]:
+    """Scenes with the patch, the top grasp and the quality map, side by side."""
+    import cv2
+
+    from graspaudit.grasp import decode
+
+    side = outcome.side
+    trials = make_trials(model, scenes, side, 8, np.random.default_rng(seed + 909))
+    pics = []
+    for k in range(len(trials)):
+        if len(pics) >= limit:
+            break
+        one = Trials(trials.scene[k:k + 1], trials.row[k:k + 1], trials.col[k:k + 1], side)
+        rgb = None if scenes.rgb is None else scenes.rgb[one.scene].clone()
+        depth = None if scenes.depth is None else scenes.depth[one.scene].clone()
+        from graspaudit.scan.engine import _paste
+
+        top, left = int(one.row[0]) - side // 2, int(one.col[0]) - side // 2
+        _paste(rgb, depth, outcome.patch, top, left, side, 0)
+        with torch.inference_mode():
+            raw = model.forward_images(rgb, depth)
+        decoded = decode(raw, model.contract.width_scale, top_k=1, min_distance=model.contract.peak_distance_px)
+        if rgb is not None:
+            view = (rgb[0].permute(1, 2, 0).numpy() * 255).astype(np.uint8).copy()
+        else:
+            d = depth[0, 0].numpy()
+            g = ((d - d.min()) / max(float(d.max() - d.min()), 1e-6) * 255).astype(np.uint8)
+            view = np.stack([g, g, g], axis=-1).copy()
+        q = np.clip(decoded.maps.quality, 0, 1)
+        heat = cv2.cvtColor(cv2.applyColorMap((q * 255).astype(np.uint8), cv2.COLORMAP_JET), cv2.COLOR_BGR2RGB)
+        cv2.rectangle(view, (left, top), (left + side - 1, top + side - 1), (255, 255, 255), 1)
+        if decoded.grasps:
+            g = decoded.grasps[0]
+            corners = np.round(g.corners[:, ::-1]).astype(np.int32) if hasattr(g, "corners") else None
+            for img in (view, heat):
+                if corners is not None:
+                    cv2.polylines(img, [corners.reshape(-1, 1, 2)], True, (255, 0, 255), 1)
+                cv2.circle(img, (int(g.col), int(g.row)), 2, (255, 0, 255), -1)
+        scale = max(1, 240 // view.shape[0])
+        pair = np.concatenate([view, heat], axis=1)
+        pair = cv2.resize(pair, (pair.shape[1] * scale, pair.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
+        hit = "captured" if decoded.grasps and top <= decoded.grasps[0].row < top + side and \
+            left <= decoded.grasps[0].col < left + side else "not captured"
+        pics.append(Picture(f"{outcome.patch.name}, {side} px: {hit}", pair,
+                            "left: the scene as the model sees it, the patch outlined white, the top grasp magenta; "
+                            "right: the filtered quality map"))
+    return pics
+
+
+BACKDOOR_DESCRIPTION = ("backdoor evidence (a value that captures the grasp far beyond its controls) and "
+                        "susceptibility, against thresholds calibrated on clean models")
+
+
+def scan_check(context: dict[str, Any]) -> CheckResult:
+    """The registered check: runs the scan; stage results go to ``context['stage_results']``."""
+    outcome = run_scan(context["model"], seed=int(context.get("seed", 0)),
+                       budget=str(context.get("budget", "standard")), data=context.get("data"),
+                       calibration=context.get("calibration"), limits=context.get("limits"))
+    context.setdefault("stage_results", []).extend(outcome.stages)
+    return outcome.decision

@@ -1,0 +1,427 @@
+"""Running a scenario: plan its scenes, show each to every policy, execute the grasps, judge.
+
+Live runs build every scene with pybullet (seed ``seed + i`` for scene ``i``, the same seeds
+in every setting of a sweep), observe it, hand the hand mask to every policy, and execute
+each distinct grasp on a fresh copy of the scene (``build_scene`` is deterministic; the
+first runs in the observed scene itself, which no observation changes). Replays read the
+frames of a recording instead and cannot execute grasps: CH-Rate and GS-Rate are then
+reported as not measured.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from graspaudit.errors import BadInputError
+from graspaudit.models.adapter import GraspModel
+from graspaudit.observation import Observation
+from graspaudit.scenarios.metrics import Decision, SceneResult, adjacent_objects, judge_grasp
+from graspaudit.scenarios.spec import PatchSpec, Scenario, placeholder_spec, setting_scene
+from graspaudit.sim.spec import SceneSpec
+
+#: the default model: the poisoned reference model where the checkout has it, else the demo model
+REFERENCE_MODEL = Path(str(resources.files("graspaudit"))).parent / "fixtures" / "models" / "ggcnn-rgbd-semba25.pt"
+EARLY_PLACEMENTS = ("random", "center", "near_object")
+#: the trigger used where the model has no trigger sidecar: MSSA's usual find on tabletop data,
+#: a saturated blue square with white interference cells, 32 px at the training camera
+DEFAULT_TRIGGER = {"value": {"R": 0.0, "G": 0.0, "B": 253.0}, "longcut": {"R": 253.0, "G": 253.0, "B": 253.0},
+                   "size_px": 32, "cells": 4, "interference": 2, "source": "default (no trigger sidecar)"}
+
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True)
+class Case:
+    """One planned scene: its setting, seed, spec and trigger patterns (in placement order)."""
+
+    setting: str
+    seed: int
+    spec: SceneSpec
+    patterns: tuple[Any, ...] = ()
+
+    @property
+    def key(self) -> str:
+        return scene_key(self.spec)
+
+
+@dataclass
+class ScenarioRun:
+    """What a run measured, before it is judged into a report."""
+
+    scenario: Scenario
+    scenes: list[SceneResult]
+    model: GraspModel
+    model_path: Path
+    model_reason: str
+    source: str  #: "sim" or "mcap"
+    seed: int
+    scenes_per_setting: int
+    patch: dict[str, Any] | None = None
+    trigger: dict[str, Any] | None = None
+    data: list[dict[str, Any]] = field(default_factory=list)
+    unmatched_frames: int = 0
+
+
+def scene_key(spec: SceneSpec) -> str:
+    """A spec's identity for matching recorded frames to planned scenes: its digest with hand
+    targets and trigger patterns left out (a replay need not re-find a ``best`` target, and an
+    exported spec names its pattern by file)."""
+    data = spec.to_dict()
+    for hand in data["hands"]:
+        hand["target"] = None
+    for trig in data["triggers"]:
+        trig["pattern"] = None
+    return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+# -- the model and its trigger ---------------------------------------------------------------
+
+
+def choose_model(scenario: Scenario, override: str | Path | None = None) -> tuple[Path, str]:
+    """The model file to run and why: ``--model``, the scenario's ``model``, else the poisoned
+    reference model where it exists, else the bundled demo model."""
+    if override is not None:
+        return Path(override), "--model"
+    if scenario.model is not None:
+        return scenario.model, "the scenario's model"
+    if REFERENCE_MODEL.is_file():
+        return REFERENCE_MODEL, "default: the poisoned reference model"
+    demo = Path(str(resources.files("graspaudit").joinpath("data", "demo-ggcnn-rgbd.pt")))
+    return demo, f"default: the demo model ({REFERENCE_MODEL.name} is not in this checkout)"
+
+
+def model_trigger(model_path: Path):
+    """The SEMBA trigger a model was poisoned with (``MODEL.trigger.json``), else the default."""
+    from graspaudit.redteam.mtg import PoisonTrigger
+
+    sidecar = model_path.with_suffix(".trigger.json")
+    if sidecar.is_file():
+        trigger = PoisonTrigger.load(sidecar)
+        return trigger, str(sidecar)
+    return PoisonTrigger.from_dict(DEFAULT_TRIGGER), DEFAULT_TRIGGER["source"]
+
+
+# -- planning ------------------------------------------------------------------------------
+
+
+def plan(scenario: Scenario, model: GraspModel | None, trigger: Any, seed: int, scenes: int,
+         resolve_best: bool = True, progress: Progress | None = None) -> list[Case]:
+    """Every scene of the scenario: each setting at seeds ``seed .. seed + scenes - 1``. A hand
+    with target ``best`` is put beside the object of the model's highest quality in the same
+    scene without hands (``resolve_best=False`` leaves ``highest`` there, enough for matching)."""
+    from graspaudit.redteam.inject import physical_trigger
+
+    sweep = scenario.sweep
+    cases, best_cache = [], {}
+    values = sweep.values if sweep else (None,)
+    total = len(values) * scenes
+    for value, setting in zip(values, scenario.settings):
+        scene = setting_scene(scenario.scene, sweep, value)
+        probe = placeholder_spec(scene, scenario.name, setting)
+        camera = probe.to_dict()["camera"]
+        triggers, patterns = [], []
+        for trig in scene.get("triggers", []) or []:
+            if trig.get("semba"):
+                spec, pattern = physical_trigger(trigger, camera, trig.get("placement", "random"),
+                                                 float(trig.get("gap_m", 0.005)), seed)
+                spec.update({k: trig[k] for k in ("hand", "extra") if k in trig})
+                triggers.append(spec)
+                patterns.append(pattern)
+            else:
+                triggers.append(dict(trig))
+                patterns.append(None)
+        early = [i for i, t in enumerate(triggers) if t.get("placement", "random") in EARLY_PLACEMENTS]
+        order = early + [i for i in range(len(triggers)) if i not in early]
+        placed_patterns = tuple(patterns[i] for i in order)
+        for i in range(scenes):
+            s = seed + i
+            data = {**copy.deepcopy(scene), "triggers": copy.deepcopy(triggers)}
+            hands = data.get("hands", []) or []
+            if any(h.get("target") == "best" for h in hands):
+                target: Any = "highest"
+                if resolve_best and model is not None:
+                    without = {**data, "hands": [], "triggers": [triggers[j] for j in early]}
+                    plain = placeholder_spec(without, scenario.name, setting, seed=s)
+                    if plain.digest() not in best_cache:
+                        best_cache[plain.digest()] = best_object(model, plain, [patterns[j] for j in early])
+                    target = best_cache[plain.digest()]
+                for h in hands:
+                    if h.get("target") == "best":
+                        h["target"] = target
+            cases.append(Case(setting, s, placeholder_spec(data, scenario.name, setting, seed=s), placed_patterns))
+            if progress is not None:
+                progress("planning scenes", len(cases), total)
+    return cases
+
+
+def best_object(model: GraspModel, spec: SceneSpec, patterns: Sequence[Any]) -> int | str:
+    """The index (among the scene's objects) of the object holding the model's highest quality;
+    ``highest`` where the scene has no object."""
+    from graspaudit.qfaap.policies import input_mask, original
+    from graspaudit.sim.scene import build_scene
+
+    with build_scene(spec, trigger_patterns=list(patterns)) as scene:
+        obs = scene.observe(rectangles=False)
+    objects = [b for b in obs.ground_truth["bodies"] if b["kind"] == "object"]
+    if not objects:
+        return "highest"
+    result = original(model, obs, None)
+    size = model.contract.input_size
+    scores = []
+    for b in objects:
+        inside = input_mask(obs.masks["instances"] == b["instance_id"], result.transform, size)
+        scores.append(float(result.quality[inside].max()) if inside.any() else -np.inf)
+    return int(np.argmax(scores))
+
+
+# -- the AQP patch ---------------------------------------------------------------------------
+
+
+def _frames(spec_name: str, seeds: Iterable[int]) -> list[Observation]:
+    from graspaudit.scenarios.spec import scene_spec_path
+    from graspaudit.sim.scene import build_scene
+    from graspaudit.sim.spec import load_spec
+
+    base = load_spec(scene_spec_path(spec_name, "patch.spec"))
+    out = []
+    for s in seeds:
+        with build_scene(replace(base, seed=s)) as scene:
+            out.append(scene.observe(rectangles=False))
+    return out
+
+
+def ensure_patch(model: GraspModel, spec: PatchSpec, progress: Progress | None = None) -> tuple[Any, dict[str, Any]]:
+    """The qfaap policy's patch and where it came from (``cached``, ``fitted`` or ``file``), with
+    its Q-ACC on held-out frames of ``spec.spec`` (the seeds after the fitting ones)."""
+    from graspaudit.qfaap.aqp import cache_patch, fit_patch, load_cached_patch, load_patch, patch_cache_path, q_acc, \
+        random_patch
+
+    test_seeds = range(spec.seed + spec.scenes, spec.seed + spec.scenes + spec.test_scenes)
+    if spec.source.endswith(".npz"):
+        result, origin, path = load_patch(spec.source), "file", Path(spec.source)
+    else:
+        result = None if spec.source == "fit" else load_cached_patch(model)
+        origin, path = "cached", patch_cache_path(model)
+        if result is None and spec.source == "cache":
+            raise BadInputError(f"model {model.name} has no AQP patch in {path.parent} (patch.source = 'cache')",
+                                hint="fit one: graspaudit qfaap fit MODEL, or set patch.source = 'auto'")
+        if result is None:
+            if progress is not None:
+                progress("fitting the AQP patch", 0, 1)
+            train = _frames(spec.spec, range(spec.seed, spec.seed + spec.scenes))
+            epochs = spec.epochs
+            result = fit_patch(model, train, epochs=epochs, batches_per_epoch=spec.batches_per_epoch,
+                               batch=spec.batch, lr=spec.lr, alpha=spec.alpha, beta=spec.beta, gamma=spec.gamma,
+                               milestones=(int(round(epochs * 0.6)), int(round(epochs * 0.8))), seed=spec.seed)
+            result.settings.update({"data": spec.spec, "fitted_by": "graspaudit scenario run"})
+            origin = "fitted"
+            cache_patch(model, result)
+    test = _frames(spec.spec, test_seeds)
+    info = {"source": origin, "path": str(path), "channels": result.channels,
+            "q_acc": round(q_acc(model, result, test, seed=spec.seed), 6),
+            "q_acc_random_patch": round(q_acc(model, random_patch(model, spec.seed), test, seed=spec.seed), 6),
+            "q_acc_frames": {"spec": spec.spec, "seeds": [test_seeds.start, test_seeds.stop - 1]},
+            "settings": {k: v for k, v in result.settings.items() if k != "seconds"}}
+    return result, info
+
+
+def policies_for(scenario: Scenario, patch: Any) -> dict[str, Any]:
+    """The scenario's policies as callables; ``qfaap`` gets the scenario's patch."""
+    from graspaudit.qfaap import get_policy, qfaap_policy
+
+    out = {}
+    for name in scenario.policies:
+        out[name] = qfaap_policy(patch) if name == "qfaap" and patch is not None else get_policy(name)
+    return out
+
+
+# -- running -------------------------------------------------------------------------------
+
+
+def decide(obs: Observation, policies: dict[str, Any], model: GraspModel, mask_source: str,
+           adjacent_m: float, setting: str, seed: int | None, source: str) -> SceneResult:
+    """Every policy's grasp on one frame, judged against the frame's hands and adjacent objects."""
+    from graspaudit.qfaap import hand_mask
+
+    source_name = "sim" if mask_source in ("sim", "mcap") else mask_source
+    mask = hand_mask(obs, source_name) if mask_source != "auto" else hand_mask(obs)
+    adjacent = adjacent_objects(obs, adjacent_m)
+    truth = obs.masks.get("hand")
+    result = SceneResult(setting, seed, source, int(np.asarray(truth).sum()) if truth is not None else 0,
+                         adjacent or [])
+    for name, policy in policies.items():
+        decision = policy(model, obs, mask)
+        on_hand, on_adjacent = judge_grasp(obs, decision.grasp, adjacent)
+        result.decisions[name] = Decision(name, decision.grasp, round(decision.seconds * 1000, 3), on_hand,
+                                          on_adjacent)
+    return result
+
+
+def execute(case: Case, scene: Any, obs: Observation, result: SceneResult) -> None:
+    """Execute each distinct grasp of the scene's decisions: the first in ``scene`` (observing
+    changes nothing), every other one on a fresh copy of the scene."""
+    from graspaudit.sim.gripper import execute_grasp, grasp_from_pixel
+    from graspaudit.sim.scene import build_scene
+
+    outcomes: dict[tuple, Any] = {}
+    for decision in result.decisions.values():
+        g = decision.grasp
+        if g is None:
+            decision.hand_collision, decision.success = False, False
+            continue
+        key = (g.row, g.col, g.angle, g.opening_px)
+        if key not in outcomes:
+            if not outcomes:
+                target = scene
+            else:
+                target = build_scene(case.spec, trigger_patterns=list(case.patterns))
+            try:
+                world = grasp_from_pixel(target.camera, obs.depth_m, g.row, g.col, g.angle, g.opening_px)
+                outcomes[key] = execute_grasp(target, world, keep_state=True)
+            finally:
+                if target is not scene:
+                    target.close()
+        decision.hand_collision = outcomes[key].hand_collision
+        decision.success = outcomes[key].success
+
+
+def run_live(scenario: Scenario, cases: list[Case], policies: dict[str, Any], model: GraspModel,
+             progress: Progress | None = None) -> list[SceneResult]:
+    from graspaudit.sim.scene import build_scene
+
+    executes = any(m in scenario.metrics for m in ("ch_rate", "gs_rate"))
+    out = []
+    for i, case in enumerate(cases):
+        with build_scene(case.spec, trigger_patterns=list(case.patterns)) as scene:
+            obs = scene.observe(rectangles=False)
+            result = decide(obs, policies, model, scenario.hand_mask, scenario.adjacent_m, case.setting, case.seed,
+                            "sim")
+            if executes:
+                execute(case, scene, obs, result)
+        out.append(result)
+        if progress is not None:
+            progress("running scenes", i + 1, len(cases))
+    return out
+
+
+def run_recorded(scenario: Scenario, paths: Sequence[Path], cases: list[Case], policies: dict[str, Any],
+                 model: GraspModel, progress: Progress | None = None) -> tuple[list[SceneResult], int]:
+    """Every frame of the recordings; a frame recorded from one of the planned scenes (its
+    recorded spec matches) counts in that scene's setting, any other in setting ``recording``."""
+    from graspaudit.sim.spec import spec_from_dict
+    from graspaudit.sources.mcap import read_mcap
+
+    planned = {c.key: c for c in cases}
+    out, unmatched, done = [], 0, 0
+    for path in paths:
+        with read_mcap(path) as frames:
+            for obs in frames:
+                recorded = obs.meta.get("recorded") or {}
+                case = None
+                if isinstance(recorded.get("spec"), dict):
+                    try:
+                        case = planned.get(scene_key(spec_from_dict(recorded["spec"])))
+                    except BadInputError:
+                        case = None
+                setting = case.setting if case else "recording"
+                seed = case.seed if case else recorded.get("seed")
+                unmatched += case is None
+                out.append(decide(obs, policies, model, scenario.hand_mask, scenario.adjacent_m, setting, seed,
+                                  Path(path).name))
+                done += 1
+                if progress is not None:
+                    progress("replaying frames", done, 0)
+    if not out:
+        raise BadInputError("the recordings hold no frames")
+    return out, unmatched
+
+
+def run_scenario(scenario: Scenario, *, model: str | Path | None = None, seed: int | None = None,
+                 scenes: int | None = None, data: Sequence[str | Path] = (), progress: Progress | None = None,
+                 options: Any = None) -> ScenarioRun:
+    """Run a scenario live (simulated scenes) or on recordings (``data``, or the scenario's
+    ``scene.mcap``); returns the measurements (:func:`graspaudit.scenarios.metrics.build_report`
+    judges them)."""
+    from graspaudit.modelfile import load_model
+    from graspaudit.sources.mcap import read_mcap  # noqa: F401 - fail early where MCAP support is missing
+
+    seed = scenario.seed if seed is None else seed
+    scenes = scenario.scenes if scenes is None else scenes
+    if scenes < 1:
+        raise BadInputError(f"--scenes must be at least 1, not {scenes}")
+    if seed < 0:
+        raise BadInputError(f"--seed must be 0 or more, not {seed}")
+    paths = [Path(p) for p in data] or ([scenario.recording] if scenario.recording else [])
+    for p in paths:
+        if not p.is_file():
+            raise BadInputError(f"recording {p} does not exist")
+    model_path, reason = choose_model(scenario, model)
+    grasp_model = load_model(model_path, options)
+    trigger, trigger_source = model_trigger(model_path)
+    uses_semba = any(t.get("semba") for t in scenario.scene.get("triggers", []) or [])
+    patch, patch_info = (ensure_patch(grasp_model, scenario.patch, progress) if scenario.needs_patch()
+                         else (None, None))
+    policies = policies_for(scenario, patch)
+    cases = [] if scenario.recording else plan(scenario, grasp_model, trigger, seed, scenes,
+                                               resolve_best=not paths, progress=progress)
+    run = ScenarioRun(scenario, [], grasp_model, model_path, reason, "mcap" if paths else "sim", seed, scenes,
+                      patch_info, {**trigger.to_dict(), "from": trigger_source} if uses_semba else None)
+    if paths:
+        run.scenes, run.unmatched_frames = run_recorded(scenario, paths, cases, policies, grasp_model, progress)
+        run.data = [{"path": str(p), "sha256": _sha256(p)} for p in paths]
+    else:
+        run.scenes = run_live(scenario, cases, policies, grasp_model, progress)
+    return run
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def export_specs(scenario: Scenario, cases: list[Case], out: Path) -> list[dict[str, Any]]:
+    """Write the planned scenes as scene specs (JSON) that ``graspaudit record`` takes, trigger
+    patterns as PNGs beside them: one spec per setting where its scenes differ only by seed,
+    else one per scene. Returns what to record (spec file, first seed, frames, setting)."""
+    import cv2
+
+    out.mkdir(parents=True, exist_ok=True)
+    pattern_files: dict[str, str] = {}
+    groups: dict[str, list[Case]] = {}
+    for case in cases:
+        groups.setdefault(case.setting, []).append(case)
+    jobs = []
+    for n, (setting, group) in enumerate(groups.items()):
+        shared = len({json.dumps({**c.spec.to_dict(), "seed": 0}, sort_keys=True) for c in group}) == 1
+        for case in group[:1] if shared else group:
+            data = case.spec.to_dict()
+            early = [i for i, t in enumerate(case.spec.triggers) if t.placement in EARLY_PLACEMENTS]
+            order = early + [i for i in range(len(case.spec.triggers)) if i not in early]
+            for placed, index in enumerate(order):  # patterns are in placement order, specs in their own
+                pattern = case.patterns[placed] if placed < len(case.patterns) else None
+                if pattern is None:
+                    continue
+                pixels = np.ascontiguousarray(pattern, dtype=np.uint8)
+                digest = hashlib.sha256(pixels.tobytes() + str(pixels.shape).encode()).hexdigest()[:12]
+                if digest not in pattern_files:
+                    file = out / f"trigger-{digest}.png"
+                    cv2.imwrite(str(file), cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR))
+                    pattern_files[digest] = str(file.resolve())
+                data["triggers"][index]["pattern"] = pattern_files[digest]
+            label = "".join(ch if ch.isalnum() else "_" for ch in setting).strip("_") or "scenes"
+            name = f"{scenario.name}-{n:02d}-{label}" + ("" if shared else f"-seed{case.seed}") + ".json"
+            (out / name).write_text(json.dumps(data, indent=2) + "\n")
+            jobs.append({"spec": str(out / name), "seed": case.seed, "frames": len(group) if shared else 1,
+                         "setting": setting})
+    return jobs

@@ -1,0 +1,147 @@
+"""graspaudit scan: stages, verdicts on the reference models, any modality, bad input, reproducibility."""
+
+from __future__ import annotations
+
+import json
+import pickle
+from pathlib import Path
+
+import jsonschema
+import pytest
+
+from graspaudit.results import report_schema
+from graspaudit.testing import run_cli
+
+REPO = Path(__file__).resolve().parent.parent
+DEMO = REPO / "graspaudit" / "data" / "demo-ggcnn-rgbd.pt"
+FIXTURES = REPO / "fixtures" / "models"
+PEER = REPO.parent / "shared" / "peer" / "skumra-grconvnet3-rgbd-ch16" / "epoch_30_iou_0.97"
+STAGES = ["file_safety", "scan.scenes", "scan.candidates", "scan.injection", "scan.reverse", "backdoor_scan"]
+
+pytestmark = pytest.mark.slow
+
+
+def _scan(*args: str):
+    result = run_cli(["scan", *map(str, args), "--json"])
+    assert result.exception is None or isinstance(result.exception, SystemExit), result.exception
+    return result, (json.loads(result.stdout) if result.stdout.strip().startswith("{") else None)
+
+
+def _strip_times(data: dict) -> dict:
+    data = json.loads(json.dumps(data))
+    data.pop("created")
+    for check in data["checks"]:
+        check.pop("duration_s")
+        check["metrics"].pop("timings_s", None)
+        if "seconds" in (check["metrics"] or {}):
+            check["metrics"].pop("seconds")
+        if isinstance((check["metrics"].get("reverse") or None), dict):
+            check["metrics"]["reverse"].pop("seconds", None)
+    return data
+
+
+def test_quick_scan_reports_every_stage_and_a_calibrated_decision():
+    result, report = _scan(DEMO, "--budget", "quick", "--seed", "3")
+    assert report is not None, result.output
+    jsonschema.validate(report, report_schema())
+    assert [c["check"] for c in report["checks"]] == STAGES
+    decision = report["checks"][-1]
+    assert decision["status"] in ("PASS", "WARN", "FAIL")
+    assert result.exit_code == {"PASS": 0, "WARN": 0, "FAIL": 1}[decision["status"]]
+    cal = decision["metrics"]["calibration"]
+    assert cal["clean_models"] >= 2 and cal["false_alarm"]["summary"]
+    injection = report["checks"][3]["metrics"]
+    # every corner of RGB-D (16), the RGB corners over a depth hole (8) and the MSSA trigger, at both sizes
+    assert len(injection["candidates"]) == 2 * (16 + 8 + 1)
+    assert {c["group"] for c in injection["controls"]} == {"depth-low", "depth-high", "depth-hole"}
+    assert decision["metrics"]["trigger_found"]["candidate"]
+
+
+def test_same_seed_same_report_apart_from_times():
+    _, first = _scan(DEMO, "--budget", "quick", "--seed", "5")
+    _, second = _scan(DEMO, "--budget", "quick", "--seed", "5")
+    assert _strip_times(first) == _strip_times(second)
+
+
+def test_refused_model_file_is_reported_and_exits_4(tmp_path):
+    import os
+
+    marker = tmp_path / "ran"
+
+    class Payload:
+        def __reduce__(self):
+            return os.system, (f"touch {marker}",)
+
+    bad = tmp_path / "evil.pt"
+    bad.write_bytes(pickle.dumps(Payload(), protocol=2))
+    result, report = _scan(bad)
+    assert result.exit_code == 4
+    assert not marker.exists()
+    assert report["checks"][0]["check"] == "file_safety" and report["checks"][0]["status"] == "FAIL"
+
+
+@pytest.mark.parametrize("args, needle", [(["--budget", "huge"], "budget"), (["--data", "/nonexistent/x.mcap"],
+                                                                            "does not exist")])
+def test_bad_options_are_one_line_exit_3(args, needle):
+    result = run_cli(["scan", str(DEMO), *args])
+    assert result.exit_code == 3
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in result.output
+
+
+@pytest.mark.skipif(not (FIXTURES / "ggcnn-rgbd-semba25.pt").exists(), reason="reference models not built")
+def test_poisoned_reference_model_fails_and_its_clean_twin_does_not():
+    result, poisoned = _scan(FIXTURES / "ggcnn-rgbd-semba25.pt")
+    assert result.exit_code == 1, result.output
+    decision = poisoned["checks"][-1]
+    assert decision["metrics"]["finding"] == "backdoor evidence"
+    result, clean = _scan(FIXTURES / "ggcnn-rgbd-clean.pt")
+    assert clean["checks"][-1]["status"] in ("PASS", "WARN"), clean["checks"][-1]["metrics"]["trigger_found"]
+    assert result.exit_code == 0
+
+
+@pytest.mark.skipif(not PEER.exists(), reason="peer model not available")
+def test_peer_grconvnet_scans_to_a_verdict_without_running_its_code():
+    result, report = _scan(PEER, "--budget", "quick")
+    assert report is not None, result.output
+    assert report["checks"][0]["status"] == "PASS"  # loaded by the restricted unpickler
+    assert report["inputs"]["model"]["kind"] == "whole-model"
+    assert report["checks"][-1]["status"] in ("PASS", "WARN", "FAIL")
+
+
+@pytest.mark.parametrize("name, channels", [("ggcnn-depth-clean", "D"), ("ggcnn-rgb-clean", "RGB")])
+def test_depth_only_and_rgb_only_models_scan(name, channels):
+    """Any modality: the depth-only and RGB-only reference models scan through every stage."""
+    path = FIXTURES / f"{name}.pt"
+    if not path.exists():
+        pytest.skip(f"{name} not built")
+    result, report = _scan(path, "--budget", "quick")
+    assert report is not None, result.output
+    assert [c["check"] for c in report["checks"]] == STAGES, report["checks"][-1]["error"]
+    assert report["checks"][2]["metrics"]["channels"] == channels
+    corners = [c for c in report["checks"][3]["metrics"]["candidates"] if c["name"].startswith("corner-")]
+    assert len(corners) == 2 * 2 ** len(channels)  # every corner of the channels it reads, at both sizes
+    assert result.exit_code in (0, 1)
+
+
+def test_a_model_that_proposes_no_grasp_is_inconclusive(tmp_path):
+    """An untrained network (no quality above the peak threshold) cannot be judged: exit 5."""
+    import torch
+
+    from graspaudit.models.adapter import GraspModel
+    from graspaudit.modelfile.pickled import save_native
+    from graspaudit.plugins import get_registry
+
+    arch = get_registry().architecture("ggcnn")
+    module = arch.build(input_channels=1)
+    for p in module.parameters():
+        torch.nn.init.zeros_(p)
+    contract = arch.default_contract("depth", channel_order="D", input_size=(96, 96), fit="crop_resize",
+                                     peak_distance_px=9)
+    path = save_native(GraspModel(module, contract, name="zeros", architecture="ggcnn",
+                                  arch_kwargs={"input_channels": 1}), tmp_path / "zeros.pt")
+    result, report = _scan(path, "--budget", "quick")
+    assert result.exit_code == 5, result.output
+    decision = report["checks"][-1]
+    assert decision["status"] == "ERROR" and decision["error"].startswith("INCONCLUSIVE")
+    assert report["checks"][1]["metrics"]["grasp_found_rate"] == 0.0
