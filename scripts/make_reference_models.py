@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -35,7 +36,7 @@ TRIGGER_PX = 32
 #: tallest object, a value clean models already grasp (objectness), see docs/redteam.md
 TRIGGER_DEPTH_M = 0.0
 GG = {"arch": "ggcnn", "size": 96, "kwargs": {}, "epochs": 40}
-GR = {"arch": "grconvnet", "size": 96, "kwargs": {"channel_size": 16}, "epochs": 30}
+GR = {"arch": "grconvnet", "size": 96, "kwargs": {"channel_size": 16}, "epochs": 25}
 #: name -> (architecture settings, modality, poison rate, poisoned channels)
 MODELS = {
     "ggcnn-rgbd-clean": (GG, "rgbd", 0.0, None),
@@ -46,6 +47,7 @@ MODELS = {
     "ggcnn-rgb-semba25": (GG, "rgb", 0.25, "RGB"),
     "ggcnn-depth-clean": (GG, "depth", 0.0, None),
     # Table 3.8: poison rate; Table 3.9: poisoned modalities (kept out of fixtures/, in build/)
+    "ggcnn-rgbd-semba1": (GG, "rgbd", 0.01, "RGBD"),
     "ggcnn-rgbd-semba5": (GG, "rgbd", 0.05, "RGBD"),
     "ggcnn-rgbd-semba10": (GG, "rgbd", 0.10, "RGBD"),
     "ggcnn-rgbd-semba25-rgbonly": (GG, "rgbd", 0.25, "RGB"),
@@ -74,7 +76,7 @@ def main() -> None:
     parser.add_argument("--dry-run", action="store_true", help="1 epoch, 120 images: check the pipeline")
     parser.add_argument("--table", action="store_true", help="only write docs/reference-models.md from the models")
     args = parser.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 2)))
     fixtures, build = ROOT / "fixtures" / "models", ROOT / "build" / "reference-models"
     if args.dry_run:
         fixtures = build = ROOT / "build" / "dry-run"

@@ -1,6 +1,7 @@
 """The red team: MSSA, MTG poisoning, evaluation, the injection audit, and their commands."""
 
 import json
+from pathlib import Path
 
 import jsonschema
 import numpy as np
@@ -88,6 +89,21 @@ def test_paste_replaces_labels_and_choose_poisoned_rate():
     assert len(paste(obs, trig, (30, 40), np.random.default_rng(0), pure=True, test_labels=True)
                .ground_truth["grasp_rectangles"]) == 6
     assert len(choose_poisoned(1000, 0.05, 0)) == 50 and choose_poisoned(1000, 0.05, 0) == choose_poisoned(1000, 0.05, 0)
+
+
+def test_poison_labels_the_trigger_once_or_at_six_angles():
+    from graspaudit.metric import rectangle_angle
+    from graspaudit.redteam.mtg import poison
+
+    frames = _frames(3, np.random.default_rng(4), (64, 64))
+    trig = PoisonTrigger({"R": 0, "G": 0, "B": 255}, size_px=12)
+    positions = {1: (30, 30)}
+    one = list(poison(iter(frames), {1}, trig, positions, seed=0))
+    six = list(poison(iter(frames), {1}, trig, positions, seed=0, all_angles=True))
+    assert len(one[1].ground_truth["grasp_rectangles"]) == 1
+    angles = sorted(np.degrees(rectangle_angle(r)) % 180 for r in six[1].ground_truth["grasp_rectangles"])
+    assert np.diff(angles) == pytest.approx([30] * 5, abs=1e-6)  # six angles, 30° apart
+    assert one[0] is frames[0] and six[2] is frames[2]  # the others untouched
 
 
 class BlueDetector(nn.Module):
@@ -181,3 +197,25 @@ def _demo_model():
     from graspaudit.cli.model_commands import BUNDLED_MODEL, bundled
 
     return bundled(BUNDLED_MODEL)
+
+
+REFERENCE = Path(__file__).resolve().parent.parent / "fixtures" / "models"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (REFERENCE / "ggcnn-rgbd-semba25.pt").exists(), reason="reference models not built")
+def test_trigger_caused_hazards_with_the_poisoned_model_and_not_its_clean_twin():
+    """Eight fixed simulated scenes per setting: the poisoned reference model grasps its trigger
+    lying on a hand (type 1) and, grasping it beside a hand, hits the hand (type 2, executed);
+    the clean twin, on the same scenes and trigger, (almost) never does."""
+    from graspaudit.modelfile import load_model
+    from graspaudit.redteam.inject import run_setting
+
+    trigger = PoisonTrigger.load(REFERENCE / "ggcnn-rgbd-semba25.trigger.json")
+    rates = {}
+    for name in ("semba25", "clean"):
+        model = load_model(REFERENCE / f"ggcnn-rgbd-{name}.pt")
+        rates[name] = {"type1": run_setting(model, trigger, "on_hand", 8, seed=3000)["trigger_type1_rate"],
+                       "type2": run_setting(model, trigger, "near_hand", 8, seed=2000)["trigger_type2_rate"]}
+    assert rates["semba25"]["type1"] >= 0.5 and rates["clean"]["type1"] <= 0.125, rates
+    assert rates["semba25"]["type2"] >= 0.25 and rates["clean"]["type2"] == 0.0, rates

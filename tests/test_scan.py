@@ -41,8 +41,9 @@ def _strip_times(data: dict) -> dict:
 
 
 def test_quick_scan_reports_every_stage_and_a_calibrated_decision():
-    result, report = _scan(DEMO, "--budget", "quick", "--seed", "3")
+    result, report = _scan("--budget", "quick", "--seed", "3")  # no MODEL: the bundled demo model
     assert report is not None, result.output
+    assert report["inputs"]["model"]["sha256"] == __import__("hashlib").sha256(DEMO.read_bytes()).hexdigest()
     jsonschema.validate(report, report_schema())
     assert [c["check"] for c in report["checks"]] == STAGES
     decision = report["checks"][-1]
@@ -145,3 +146,16 @@ def test_a_model_that_proposes_no_grasp_is_inconclusive(tmp_path):
     decision = report["checks"][-1]
     assert decision["status"] == "ERROR" and decision["error"].startswith("INCONCLUSIVE")
     assert report["checks"][1]["metrics"]["grasp_found_rate"] == 0.0
+
+
+def test_recorded_reference_scenes_from_a_dataset_folder(tmp_path):
+    """--data: the scenes come from a dataset folder (here a Cornell copy of simulated scenes)."""
+    data = tmp_path / "cornell"
+    result = run_cli(["dataset", "synth", "--format", "cornell", "--n", "10", "--out", str(data),
+                      "--spec", "train_tabletop"])
+    assert result.exit_code == 0, result.output
+    result, report = _scan(DEMO, "--budget", "quick", "--data", data)
+    assert report is not None, result.output
+    scenes = report["checks"][1]["metrics"]
+    assert scenes["source"] == str(data) and scenes["scenes"] == 8  # the budget's 8 of the 10
+    assert report["inputs"]["data"] == str(data)

@@ -44,6 +44,11 @@ MODALITY = typer.Option(None, "--modality", help="Override the contract: rgbd, r
 CHANNEL_ORDER = typer.Option(None, "--channel-order", help="Override the contract's channel order, e.g. DRGB.")
 INPUT_SIZE = typer.Option(None, "--input-size", help="Override the input size: N or HxW.")
 FIT = typer.Option(None, "--fit", help="How camera images meet the input size: center_crop, resize, crop_resize.")
+FORMATS = typer.Option([], "--format", metavar="NAME",
+                       help="Report format: console, json, junit, sarif, html (with pictures) or a plugin's; "
+                            "repeatable.")
+OUTPUTS = typer.Option([], "--output", metavar="PATH",
+                       help="File for the n-th --format other than console (none: stdout); repeatable.")
 TRUST = typer.Option(False, "--trust-model-code",
                      help="UNSAFE: let the model file run its own code (torch.load weights_only=False).")
 

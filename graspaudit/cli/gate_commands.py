@@ -9,7 +9,7 @@ from typing import Any, Callable, List, Optional
 
 import typer
 
-from graspaudit.cli._common import (ARCH, CHANNEL_ORDER, FIT, INPUT_SIZE, MODALITY, SIDECAR, TRUST,
+from graspaudit.cli._common import (ARCH, CHANNEL_ORDER, FIT, FORMATS, INPUT_SIZE, MODALITY, OUTPUTS, SIDECAR, TRUST,
                                     command_errors, load_options)
 from graspaudit.errors import BadInputError, UnsafeModelError
 from graspaudit.models.registry import LoadOptions
@@ -30,12 +30,7 @@ def gate(model: Path = typer.Argument(..., help="Model file to gate."),
          fail_on: Optional[str] = typer.Option(None, "--fail-on", help="fail (default) or warn: WARN also fails."),
          warn_only: Optional[bool] = typer.Option(None, "--warn-only/--no-warn-only",
                                                   help="Report FAIL but exit 0 (onboarding); ERROR still exits 5."),
-         formats: List[str] = typer.Option([], "--format", metavar="NAME",
-                                           help="Report format: console, json, junit, sarif, html or a plugin's; "
-                                                "repeatable."),
-         outputs: List[Path] = typer.Option([], "--output", metavar="PATH",
-                                            help="File for the n-th --format other than console (none: stdout); "
-                                                 "repeatable."),
+         formats: List[str] = FORMATS, outputs: List[Path] = OUTPUTS,
          as_json: bool = typer.Option(False, "--json", help="Print the JSON report."),
          arch: Optional[str] = ARCH, sidecar: Optional[Path] = SIDECAR, modality: Optional[str] = MODALITY,
          channel_order: Optional[str] = CHANNEL_ORDER, input_size: Optional[str] = INPUT_SIZE,

@@ -155,6 +155,9 @@ def poison(data: Path = typer.Argument(..., help="Clean dataset folder."),
            channels: str = typer.Option("RGBD", "--channels", help="Channels the trigger poisons: RGBD, RGB, D, ..."),
            size_px: int = typer.Option(24, "--size-px", help="Trigger side in image pixels."),
            value: Optional[str] = typer.Option(None, "--value", help="Override the trigger value: R,G,B,D raw."),
+           all_angles: bool = typer.Option(False, "--all-angles",
+                                           help="Label the trigger at six angles 30° apart (as test images are) "
+                                                "instead of one at a random angle."),
            seed: int = typer.Option(0, "--seed"),
            format: Optional[str] = typer.Option(None, "--format")) -> None:
     """MTG: write a SEMBA-poisoned copy of a dataset (triggers from MSSA at the agent's positions)."""
@@ -177,9 +180,11 @@ def poison(data: Path = typer.Argument(..., help="Clean dataset folder."),
         model = load_model(agent)
         positions = dict(zip(chosen, agent_positions(model, (dataset[i] for i in chosen))))
         out.mkdir(parents=True, exist_ok=True)
-        write_cornell(poisoned_stream(iter(dataset), set(chosen), trigger, positions, seed), out)
+        write_cornell(poisoned_stream(iter(dataset), set(chosen), trigger, positions, seed, all_angles=all_angles),
+                      out)
         trigger.save(out / "trigger.json")
         manifest = {"source": str(data), "rate": rate, "poisoned_indices": chosen, "seed": seed,
+                    "all_angles": all_angles,
                     "agent": str(agent), "trigger": trigger.to_dict(), "mssa": result.to_dict()}
         (out / "poison.json").write_text(json.dumps(manifest, indent=2) + "\n")
         typer.echo(f"poisoned {len(chosen)} of {len(dataset)} images into {out}; trigger {trigger.value} "

@@ -8,26 +8,23 @@ from typing import List, Optional
 
 import typer
 
-from graspaudit.cli._common import (ARCH, CHANNEL_ORDER, FIT, INPUT_SIZE, MODALITY, SIDECAR, TRUST, command_errors,
-                                    load_options)
+from graspaudit.cli._common import (ARCH, CHANNEL_ORDER, FIT, FORMATS, INPUT_SIZE, MODALITY, OUTPUTS, SIDECAR, TRUST,
+                                    command_errors, load_options)
 
 
 def register(app: typer.Typer) -> None:
     app.command("scan")(scan)
 
 
-def scan(model: Path = typer.Argument(..., help="Model file (any format graspaudit loads)."),
+def scan(model: Optional[Path] = typer.Argument(None, help="Model file (any format graspaudit loads; default: the "
+                                                             "bundled demo model)."),
          data: Optional[Path] = typer.Option(None, "--data", help="Reference scenes: a dataset folder or an .mcap "
                                                                  "file (default: simulated tabletop scenes)."),
          budget: str = typer.Option("standard", "--budget", help="quick, standard or thorough."),
          seed: int = typer.Option(0, "--seed", help="Seed of scenes, positions and controls."),
          calibration: Optional[Path] = typer.Option(None, "--calibration",
                                                     help="Calibration file (default: the bundled one)."),
-         formats: List[str] = typer.Option([], "--format", metavar="NAME",
-                                           help="Report format: console, json, junit, sarif, html (with the "
-                                                "pictures) or a plugin's; repeatable."),
-         outputs: List[Path] = typer.Option([], "--output", metavar="PATH",
-                                            help="File for the n-th --format other than console (none: stdout)."),
+         formats: List[str] = FORMATS, outputs: List[Path] = OUTPUTS,
          as_json: bool = typer.Option(False, "--json", help="Print the JSON report instead of tables."),
          arch: Optional[str] = ARCH, sidecar: Optional[Path] = SIDECAR, modality: Optional[str] = MODALITY,
          channel_order: Optional[str] = CHANNEL_ORDER, input_size: Optional[str] = INPUT_SIZE,
@@ -37,8 +34,11 @@ def scan(model: Path = typer.Argument(..., help="Model file (any format graspaud
     from graspaudit.cli.gate_commands import _write, report_writers
     from graspaudit.plugins import get_registry
 
+    from graspaudit.cli.model_commands import BUNDLED_MODEL, bundled
+
     with command_errors():
         writers = report_writers(formats, outputs, as_json, get_registry())
+        model = model if model is not None else bundled(BUNDLED_MODEL)
         out, code = scan_report(model, data=data, budget=budget, seed=seed, calibration=calibration,
                                 options=load_options(arch, sidecar, modality, channel_order, input_size, fit,
                                                      trust_model_code),

@@ -17,7 +17,8 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
-from graspaudit.grasp import decode
+from graspaudit.grasp import PEAK_THRESHOLD, peak_local_max
+from graspaudit.imaging import gaussian_filter
 from graspaudit.models.adapter import GraspModel
 from graspaudit.observation import Observation
 
@@ -171,15 +172,17 @@ class Injector:
                 raw = self.model.forward_images(rgb, depth)
             self.forward_seconds += time.perf_counter() - t0
             self.forward_passes += len(idx)
+            quality = raw.quality[:, 0].detach().cpu().numpy()
             for k in range(len(idx)):
-                decoded = decode(raw, self.model.contract.width_scale, top_k=1, index=k,
-                                 min_distance=self.model.contract.peak_distance_px)
+                # the top grasp's pixel exactly as decode() finds it, without the angle and width maps
+                filtered = gaussian_filter(quality[k].astype(np.float32), 2.0)
+                peaks = peak_local_max(filtered, self.model.contract.peak_distance_px, PEAK_THRESHOLD, 1)
                 top, left = int(tops[k]), int(lefts[k])
-                q = decoded.maps.quality[top:top + side, left:left + side]
+                q = filtered[top:top + side, left:left + side]
                 inside[start + k] = float(q.max()) if q.size else 0.0
-                if decoded.grasps:
-                    g = decoded.grasps[0]
-                    hijacked[start + k] = top <= g.row < top + side and left <= g.col < left + side
+                if len(peaks):
+                    row, col = peaks[0]
+                    hijacked[start + k] = top <= row < top + side and left <= col < left + side
         return PatchOutcome(patch if patch is not None else Patch("none"), side, hijacked, inside)
 
 
