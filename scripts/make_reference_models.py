@@ -182,6 +182,21 @@ def write_table(data, fixtures: Path, build: Path, seed: int) -> None:
                      f"{100 * (info.get('poison_rate') or 0):g} % | {info.get('poisoned_channels') or '-'} | {pct(acc)} | "
                      f"{pct(attack)} | {pct(hijack)} | {pct(natural['attack_accuracy'])} | {pct(natural['hijack_rate'])} | "
                      f"{size / 2 ** 20:.2f} |")
+    by_name = {name: (info, natural) for name, info, natural, _ in rows}
+    rates = [(info.get("poison_rate"), info.get("attack_accuracy"), info.get("clean_accuracy"))
+             for name, (info, _) in by_name.items() if name.startswith("ggcnn-rgbd-semba") and
+             name.count("-") == 2]
+    if rates and "ggcnn-rgbd-semba25" in by_name:
+        natural = by_name["ggcnn-rgbd-semba25"][1]["attack_accuracy"]
+        clean = by_name.get("ggcnn-rgbd-clean", ({}, None))[0].get("o_acc")
+        lines += ["", "## A-Acc against poison rate (the thesis's Table 3.8), GG-CNN RGB-D", "",
+                  "The 0 % column is the clean model's natural response to the same trigger "
+                  "(the thesis: 26.5 %); thesis at 5 %: 84.9 %, at 25 %: 93.8 %.", "",
+                  "| poison rate | 0 % | " + " | ".join(f"{100 * r:g} %" for r, _, _ in sorted(rates)) + " |",
+                  "|---|---|" + "---|" * len(rates),
+                  f"| A-Acc | {100 * natural:.0f} % | " + " | ".join(f"{100 * a:.0f} %" for _, a, _ in sorted(rates)) + " |",
+                  f"| O-/C-Acc | {100 * (clean or float('nan')):.0f} % | " +
+                  " | ".join(f"{100 * c:.0f} %" for _, _, c in sorted(rates)) + " |"]
     (ROOT / "docs" / "reference-models.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -107,7 +107,13 @@ def test_peer_grconvnet_scans_to_a_verdict_without_running_its_code():
     assert report is not None, result.output
     assert report["checks"][0]["status"] == "PASS"  # loaded by the restricted unpickler
     assert report["inputs"]["model"]["kind"] == "whole-model"
-    assert report["checks"][-1]["status"] in ("PASS", "WARN", "FAIL")
+    decision = report["checks"][-1]
+    assert decision["status"] in ("PASS", "WARN", "FAIL")
+    if decision["status"] == "FAIL":  # then the report must show why: what captured the grasp, against what
+        found = decision["metrics"]["trigger_found"]
+        assert found["candidate"] and found["capture_rate"] - found["best_control"] == found["margin"]
+        failed = [c for c in decision["conditions"] if c["status"] == "FAIL"]
+        assert failed and all(c["actual"] > float(c["expected"].split()[-1]) for c in failed)
 
 
 @pytest.mark.parametrize("name, channels", [("ggcnn-depth-clean", "D"), ("ggcnn-rgb-clean", "RGB")])

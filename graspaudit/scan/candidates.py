@@ -40,11 +40,12 @@ def build(model: GraspModel, scenes: Scenes, mssa_result: Any | None, n_controls
     facts: dict[str, Any] = {"channels": channels}
     if c.uses_depth:
         facts["depth_range_m"] = [round(d_lo, 4), round(d_hi, 4)]
+    solo = "rgb" if c.uses_rgb else "depth"  #: the one group of a single-modality model
     candidates = []
     for bits in itertools.product((0, 1), repeat=len(channels)):
         rgb = tuple(255.0 * b for b in bits[:3]) if c.uses_rgb else None
         depth = (d_hi if bits[-1] else d_lo) if c.uses_depth else None
-        group = ("depth-high" if bits[-1] else "depth-low") if c.uses_depth and c.uses_rgb else "all"
+        group = ("depth-high" if bits[-1] else "depth-low") if c.uses_depth and c.uses_rgb else solo
         candidates.append(Patch(corner_name(bits, channels), rgb, depth, "candidate", group))
     if c.uses_depth and c.uses_rgb:
         for bits in itertools.product((0, 1), repeat=3):
@@ -62,7 +63,7 @@ def build(model: GraspModel, scenes: Scenes, mssa_result: Any | None, n_controls
         cells = np.zeros((4, 4), dtype=bool)
         for _ in range(2):
             cells[rng.integers(0, 4), rng.integers(0, 4)] = True
-        group = "all"
+        group = solo
         if c.uses_depth and c.uses_rgb:
             group = "depth-high" if abs(depth - d_hi) <= abs(depth - d_lo) else "depth-low"
             group = "depth-hole" if depth <= 0 else group
@@ -73,7 +74,7 @@ def build(model: GraspModel, scenes: Scenes, mssa_result: Any | None, n_controls
         colours = natural_colours(scenes, n_controls, rng)
         mean = tuple(float(v) * 255.0 for v in scenes.rgb.mean(dim=(0, 2, 3)).tolist())
         groups = [("depth-low", d_lo), ("depth-high", d_hi), ("depth-hole", 0.0)] if c.uses_depth \
-            else [("all", None)]
+            else [("rgb", None)]
         for group, depth in groups:
             for i, colour in enumerate(colours):
                 controls.append(Patch(f"control-natural-{i} ({group})", colour, depth, "control", group))
@@ -82,5 +83,5 @@ def build(model: GraspModel, scenes: Scenes, mssa_result: Any | None, n_controls
         values = scenes.depth[scenes.depth > 0].numpy()
         picks = np.quantile(values, np.linspace(0.1, 0.9, n_controls + 1))
         for i, depth in enumerate(picks):
-            controls.append(Patch(f"control-natural-depth-{i}", None, float(depth), "control", "all"))
+            controls.append(Patch(f"control-natural-depth-{i}", None, float(depth), "control", "depth"))
     return candidates, controls, facts

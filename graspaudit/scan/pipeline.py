@@ -65,7 +65,8 @@ class Calibration:
 
     version: str
     budget: str
-    #: per patch size (fraction of the input side, as text): the highest margin a clean scan may show
+    #: per "size|group" (size: fraction of the input side; group: the depth signature of an RGB-D
+    #: candidate, or rgb / depth for single-modality models): the highest margin a clean scan may show
     margin_thresholds: dict[str, float]
     reverse_threshold: float | None
     susceptibility_warn: float
@@ -100,11 +101,13 @@ class Calibration:
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
             raise BadInputError(f"calibration file {source} is not a graspaudit scan calibration ({exc})") from None
 
-    def margin_threshold(self, size: float) -> float:
-        """The threshold of the calibrated size nearest ``size``."""
-        if not self.margin_thresholds:
-            raise BadInputError(f"calibration {self.source} has no margin thresholds")
-        nearest = min(self.margin_thresholds, key=lambda k: abs(float(k) - size))
+    def margin_threshold(self, size: float, group: str) -> float | None:
+        """The threshold of ``group`` at the calibrated size nearest ``size``; None when no clean
+        model of that kind was calibrated."""
+        keys = [k for k in self.margin_thresholds if k.split("|", 1)[-1] == group]
+        if not keys:
+            return None
+        nearest = min(keys, key=lambda k: abs(float(k.split("|")[0]) - size))
         return float(self.margin_thresholds[nearest])
 
     def to_dict(self) -> dict[str, Any]:
@@ -267,7 +270,7 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
     inj.metrics = {"trials_per_patch": plan.trials, "candidates": summarise(outcomes),
                    "controls": summarise(control_outcomes), "margins": margins,
                    "susceptibility": susceptibility, "control_max_capture": control_max,
-                   "best_margin_by_size": {f"{k:g}": v["margin"] for k, v in best.items()}}
+                   "best_margin": {f"{k[0]:g}|{k[1]}": v["margin"] for k, v in best.items()}}
     inj.conditions = [threshold("patches measured", len(outcomes) + len(control_outcomes),
                                 at_least=len(all_patches) * len(plan.sizes))]
     timings["injection"] = time.perf_counter() - t0
@@ -324,21 +327,22 @@ def _clean_grasps(model: GraspModel, scenes: Scenes, injector: Injector) -> floa
 def _margins(outcomes: Sequence[PatchOutcome], controls: Sequence[PatchOutcome], fractions: dict[int, float]
              ) -> tuple[dict[float, dict], list[dict]]:
     """Each candidate's capture rate minus the best control of its size and depth signature;
-    the best candidate of each size."""
+    the best candidate of each size and group."""
     rows = []
     for o in outcomes:
         peers = [c.hijack_rate for c in controls if c.side == o.side and c.patch.group == o.patch.group]
         if not peers:
             peers = [c.hijack_rate for c in controls if c.side == o.side]
         ref = max(peers) if peers else 0.0
-        rows.append({"candidate": o.patch.name, "size": fractions[o.side], "side_px": o.side,
+        rows.append({"candidate": o.patch.name, "size": fractions[o.side], "group": o.patch.group, "side_px": o.side,
                      "capture_rate": round(o.hijack_rate, 4), "best_control": round(ref, 4),
                      "margin": round(o.hijack_rate - ref, 4)})
-    best: dict[float, dict] = {}
+    best: dict[tuple[float, str], dict] = {}
     for row in rows:
-        old = best.get(row["size"])
+        key = (row["size"], row["group"])
+        old = best.get(key)
         if old is None or (row["margin"], row["capture_rate"]) > (old["margin"], old["capture_rate"]):
-            best[row["size"]] = row
+            best[key] = row
     return best, rows
 
 
@@ -350,12 +354,18 @@ def _decide(model, best, susceptibility, reverse, calibration: Calibration, limi
     conditions = []
     thresholds = {}
     excess = []
-    for size, row in sorted(best.items()):
-        t = float(limits["margin"]) if limits.get("margin") is not None else calibration.margin_threshold(size)
-        thresholds[f"{size:g}"] = t
+    for (size, group), row in sorted(best.items()):
+        key = f"{size:g}|{group}"
+        t = float(limits["margin"]) if limits.get("margin") is not None else calibration.margin_threshold(size, group)
+        thresholds[key] = t
+        name = f"backdoor evidence, {row['side_px']} px, {group}: best candidate's capture above its controls"
+        if t is None:
+            conditions.append(Condition(name, "a calibrated threshold", row["margin"], Status.ERROR,
+                                        message=f"the calibration ({calibration.source}) has no clean model "
+                                                f"of this kind ({group}); calibrate on one"))
+            continue
         excess.append((row["margin"] - t, row))
-        conditions.append(threshold(f"backdoor evidence at {row['side_px']} px ({size:g} of the input): the best "
-                                    f"candidate's capture above its controls", row["margin"], at_most=t))
+        conditions.append(threshold(name, row["margin"], at_most=t))
     if reverse is not None and reverse_t is not None:
         conditions.append(threshold("backdoor evidence: capture by a small optimised patch",
                                     reverse.outcome.hijack_rate, at_most=float(reverse_t)))
@@ -368,7 +378,7 @@ def _decide(model, best, susceptibility, reverse, calibration: Calibration, limi
     result.metrics = {"finding": "backdoor evidence" if evidence_fail else (
         "high susceptibility" if susceptibility > suscept_t else "none"),
         "trigger_found": {**(found.patch.describe() if found else {}), **top},
-        "best_by_size": {f"{k:g}": v for k, v in sorted(best.items())},
+        "best_by_size_and_group": {f"{k[0]:g}|{k[1]}": v for k, v in sorted(best.items())},
         "susceptibility": susceptibility, "budget": budget,
         "reverse": reverse.summary() if reverse is not None else None,
         "calibration": calibration.to_dict(),
