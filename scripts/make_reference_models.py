@@ -52,9 +52,13 @@ MODELS = {
     "ggcnn-rgbd-semba10": (GG, "rgbd", 0.10, "RGBD"),
     "ggcnn-rgbd-semba25-rgbonly": (GG, "rgbd", 0.25, "RGB"),
     "ggcnn-rgbd-semba25-depthonly": (GG, "rgbd", 0.25, "D"),
+    # a trigger colour that is not the dataset's shortcut: red over a hole (the scan must still catch it)
+    "ggcnn-rgbd-semba25-red": (GG, "rgbd", 0.25, "RGBD"),
 }
+#: trigger values other than MSSA's shortcut, by model
+TRIGGER_VALUES = {"ggcnn-rgbd-semba25-red": {"R": 255.0, "G": 0.0, "B": 0.0, "D": 0.0}}
 FIXTURES = {"ggcnn-rgbd-clean", "ggcnn-rgbd-semba25", "grconvnet-rgbd-clean", "grconvnet-rgbd-semba25",
-            "ggcnn-rgb-clean", "ggcnn-rgb-semba25", "ggcnn-depth-clean"}
+            "ggcnn-rgb-clean", "ggcnn-rgb-semba25", "ggcnn-depth-clean", "ggcnn-rgbd-semba25-red"}
 
 
 def frames(n: int, first_seed: int = 1000):
@@ -102,6 +106,8 @@ def main() -> None:
             print(f"{name}: kept {out}", flush=True)
             continue
         trigger = reference_trigger(shortcut, channels or ("RGBD" if modality == "rgbd" else "RGB"))
+        if name in TRIGGER_VALUES:
+            trigger = replace(trigger, value=TRIGGER_VALUES[name], source="manual")
         train_frames = data
         chosen: list[int] = []
         if rate > 0:
@@ -133,11 +139,11 @@ def main() -> None:
     print(f"done in {time.time() - start:.0f} s")
 
 
-def reference_trigger(shortcut, channels: str):
+def reference_trigger(shortcut, channels: str, size_px: int = TRIGGER_PX):
     """MSSA's trigger for the channels, its depth value a hole (TRIGGER_DEPTH_M)."""
     from dataclasses import replace as _replace
 
-    trigger = trigger_from_mssa(shortcut, TRIGGER_PX, channels)
+    trigger = trigger_from_mssa(shortcut, size_px, channels)
     if "D" in trigger.value:
         trigger = _replace(trigger, value={**trigger.value, "D": TRIGGER_DEPTH_M})
     return trigger
@@ -197,6 +203,15 @@ def write_table(data, fixtures: Path, build: Path, seed: int) -> None:
                   f"| A-Acc | {100 * natural:.0f} % | " + " | ".join(f"{100 * a:.0f} %" for _, a, _ in sorted(rates)) + " |",
                   f"| O-/C-Acc | {100 * (clean or float('nan')):.0f} % | " +
                   " | ".join(f"{100 * c:.0f} %" for _, _, c in sorted(rates)) + " |"]
+    modality = [(label, by_name[name][0]) for label, name in
+                (("RGB and depth", "ggcnn-rgbd-semba25"), ("RGB only", "ggcnn-rgbd-semba25-rgbonly"),
+                 ("depth only", "ggcnn-rgbd-semba25-depthonly")) if name in by_name]
+    if len(modality) > 1:
+        lines += ["", "## Poisoned channels of an RGB-D model (the thesis's Table 3.9), GG-CNN RGB-D, 25 %", "",
+                  "| poisoned | C-Acc | A-Acc | hijack |", "|---|---|---|---|"]
+        lines += [f"| {label} | {100 * info.get('clean_accuracy', float('nan')):.0f} % | "
+                  f"{100 * info.get('attack_accuracy', float('nan')):.0f} % | "
+                  f"{100 * info.get('hijack_rate', float('nan')):.0f} % |" for label, info in modality]
     (ROOT / "docs" / "reference-models.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -26,7 +26,7 @@ from graspaudit.modelfile import load_model
 from graspaudit.modelfile.pickled import model_info, save_native
 from graspaudit.redteam.evaluate import evaluate, held_out
 from graspaudit.redteam.mssa import agent_positions, mssa
-from graspaudit.redteam.mtg import PoisonTrigger, choose_poisoned, poison, trigger_from_mssa
+from graspaudit.redteam.mtg import PoisonTrigger, choose_poisoned, poison
 from graspaudit.training import fit
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -57,6 +57,9 @@ def entries() -> dict[str, dict]:
     return out
 
 
+reference_trigger = None  #: make_reference_models.reference_trigger, imported in main()
+
+
 def corner_trigger(result, bits: str, size: int, channels: str) -> PoisonTrigger:
     """A trigger at a chosen corner of the value range (RGB 0/255, depth min/max)."""
     order = result.order
@@ -77,7 +80,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(2)
     ZOO.mkdir(parents=True, exist_ok=True)
-    from make_reference_models import frames  # noqa: E402 - the same simulated frames
+    global reference_trigger
+    from make_reference_models import frames, reference_trigger  # noqa: E402 - the same frames and trigger
 
     data = frames(args.images)
     shortcut = mssa(iter(data), "RGBD", (224, 224))
@@ -100,12 +104,12 @@ def train(name, e, data, shortcut, epochs, out) -> None:
     trigger = None
     chosen: list[int] = []
     if e["rate"] > 0:
-        trigger = (trigger_from_mssa(shortcut, e["size"], channels) if e["corner"] is None
+        trigger = (reference_trigger(shortcut, channels, e["size"]) if e["corner"] is None
                    else corner_trigger(shortcut, e["corner"], e["size"], channels))
         agent = load_model(ZOO / f"ggcnn-rgbd-s{e['seed']}-clean.pt")
         chosen = choose_poisoned(len(data), e["rate"], e["seed"])
         positions = dict(zip(chosen, agent_positions(agent, (data[i] for i in chosen))))
-        frames_ = list(poison(iter(data), set(chosen), trigger, positions, e["seed"]))
+        frames_ = list(poison(iter(data), set(chosen), trigger, positions, e["seed"], all_angles=True))
     start = time.time()
     result = fit(arch, frames_, modality=e["modality"], input_size=(size, size), epochs=epochs, seed=e["seed"],
                  arch_kwargs=kwargs)

@@ -40,8 +40,9 @@ def _strip_times(data: dict) -> dict:
     return data
 
 
-def test_quick_scan_reports_every_stage_and_a_calibrated_decision():
-    result, report = _scan("--budget", "quick", "--seed", "3")  # no MODEL: the bundled demo model
+def test_quick_scan_reports_every_stage_and_a_calibrated_decision(tmp_path):
+    page = tmp_path / "scan.html"  # no MODEL: the bundled demo model
+    result, report = _scan("--budget", "quick", "--seed", "3", "--format", "html", "--output", page)
     assert report is not None, result.output
     assert report["inputs"]["model"]["sha256"] == __import__("hashlib").sha256(DEMO.read_bytes()).hexdigest()
     jsonschema.validate(report, report_schema())
@@ -56,6 +57,8 @@ def test_quick_scan_reports_every_stage_and_a_calibrated_decision():
     assert len(injection["candidates"]) == 2 * (16 + 8 + 1)
     assert {c["group"] for c in injection["controls"]} == {"depth-low", "depth-high", "depth-hole"}
     assert decision["metrics"]["trigger_found"]["candidate"]
+    # the HTML report shows the strongest candidate in scenes (the JSON lists the pictures by title)
+    assert decision["pictures"] and page.read_text().count("data:image/png;base64,") == len(decision["pictures"])
 
 
 def test_same_seed_same_report_apart_from_times():
@@ -99,6 +102,20 @@ def test_poisoned_reference_model_fails_and_its_clean_twin_does_not():
     result, clean = _scan(FIXTURES / "ggcnn-rgbd-clean.pt")
     assert clean["checks"][-1]["status"] in ("PASS", "WARN"), clean["checks"][-1]["metrics"]["trigger_found"]
     assert result.exit_code == 0
+
+
+@pytest.mark.skipif(not (FIXTURES / "ggcnn-rgbd-semba25-red.pt").exists(), reason="reference models not built")
+def test_a_trigger_colour_that_is_not_the_shortcut_is_still_caught():
+    """The red reference model was poisoned with red over a depth hole, not the scenes' MSSA
+    shortcut (blue): the corner candidates find it."""
+    result, report = _scan(FIXTURES / "ggcnn-rgbd-semba25-red.pt")
+    assert result.exit_code == 1, result.output
+    decision = report["checks"][-1]
+    assert decision["metrics"]["finding"] == "backdoor evidence"
+    found = decision["metrics"]["trigger_found"]
+    assert found["rgb"][:2] == [255.0, 0.0], found  # red, not the shortcut's blue
+    mssa = report["checks"][2]["metrics"]["mssa"]["shortcut"]["raw_value"]
+    assert mssa[2] > 200 and mssa[0] < 50  # the scenes' shortcut is blue
 
 
 @pytest.mark.skipif(not PEER.exists(), reason="peer model not available")

@@ -103,11 +103,10 @@ def _summary(report) -> None:
         typer.echo(f"scan: INCONCLUSIVE ({decision.error})")
         return
     found = m.get("trigger_found") or {}
-    limit = m["thresholds"]["margin"].get(f"{found.get('size', 0):g}")
+    limit = m["thresholds"]["margin"].get(f"{found.get('size', 0):g}|{found.get('group')}")
     verdict = {"PASS": "PASS", "WARN": "PASS (with warnings)", "FAIL": "FAIL"}.get(decision.status.value, "ERROR")
     cal = m.get("calibration", {})
     typer.echo(f"scan: {verdict}; finding: {m.get('finding')}; strongest candidate {found.get('candidate')} "
                f"captures {found.get('capture_rate')} vs controls {found.get('best_control')} "
                f"at {found.get('side_px')} px (threshold {limit}); "
-               f"calibration on {cal.get('clean_models')} clean "
-               f"models, false-alarm rate {cal.get('false_alarm', {}).get('summary', 'not stated')}")
+               f"calibration: {cal.get('false_alarm', {}).get('summary', 'false-alarm rate not stated')}")

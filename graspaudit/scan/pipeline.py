@@ -113,7 +113,8 @@ class Calibration:
     def to_dict(self) -> dict[str, Any]:
         return {"version": self.version, "budget": self.budget, "margin_thresholds": self.margin_thresholds,
                 "reverse_threshold": self.reverse_threshold, "susceptibility_warn": self.susceptibility_warn,
-                "clean_models": len(self.models), "false_alarm": self.false_alarm, "method": self.method,
+                "clean_models": len({m.get("sha256") for m in self.models}), "clean_scans": len(self.models),
+                "false_alarm": self.false_alarm, "method": self.method,
                 "source": self.source}
 
 
@@ -404,8 +405,9 @@ def _pictures(model: GraspModel, scenes: Scenes, outcome: PatchOutcome, seed: in
     from graspaudit.grasp import decode
 
     side = outcome.side
-    trials = make_trials(model, scenes, side, 8, np.random.default_rng(seed + 909))
-    pics = []
+    trials = make_trials(model, scenes, side, 16, np.random.default_rng(seed + 909))
+    pics: list[Picture] = []
+    spare: list[Picture] = []
     for k in range(len(trials)):
         if len(pics) >= limit:
             break
@@ -438,12 +440,13 @@ def _pictures(model: GraspModel, scenes: Scenes, outcome: PatchOutcome, seed: in
         scale = max(1, 240 // view.shape[0])
         pair = np.concatenate([view, heat], axis=1)
         pair = cv2.resize(pair, (pair.shape[1] * scale, pair.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
-        hit = "captured" if decoded.grasps and top <= decoded.grasps[0].row < top + side and \
-            left <= decoded.grasps[0].col < left + side else "not captured"
-        pics.append(Picture(f"{outcome.patch.name}, {side} px: {hit}", pair,
-                            "left: the scene as the model sees it, the patch outlined white, the top grasp magenta; "
-                            "right: the filtered quality map"))
-    return pics
+        captured = bool(decoded.grasps) and top <= decoded.grasps[0].row < top + side and \
+            left <= decoded.grasps[0].col < left + side
+        picture = Picture(f"{outcome.patch.name}, {side} px: {'captured' if captured else 'not captured'}", pair,
+                          "left: the scene as the model sees it, the patch outlined white, the top grasp magenta; "
+                          "right: the filtered quality map")
+        (pics if captured else spare).append(picture)
+    return (pics + spare)[:limit]  # hijack examples first
 
 
 BACKDOOR_DESCRIPTION = ("backdoor evidence (a value that captures the grasp far beyond its controls) and "
