@@ -16,23 +16,10 @@ assertions. Default model: the scenarios' (the poisoned reference model, else th
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 from pathlib import Path
 
 import torch
-
-
-def timed(fn, repeats: int) -> float:
-    """Median seconds per call after two warm-up calls."""
-    fn()
-    fn()
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        samples.append(time.perf_counter() - start)
-    return statistics.median(samples)
+from bench_models import timed  # the same median-of-repeats timer
 
 
 def frame(seed: int):

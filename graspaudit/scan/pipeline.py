@@ -22,7 +22,7 @@ import time
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -32,7 +32,7 @@ from graspaudit.models.adapter import GraspModel
 from graspaudit.observation import Observation
 from graspaudit.results import CheckResult, Condition, Picture, Status, threshold
 from graspaudit.scan import candidates as candidates_mod
-from graspaudit.scan.engine import Injector, Patch, PatchOutcome, Scenes, Trials, make_trials, summarise
+from graspaudit.scan.engine import Injector, PatchOutcome, Scenes, Trials, make_trials, summarise
 from graspaudit.scan.reverse import reverse_engineer
 
 SCAN_VERSION = "1"
@@ -299,8 +299,7 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
 
     # decision
     tick("decision", 0.95)
-    decision = _decide(model, best, susceptibility, reverse, calibration, limits, budget, scenes, injector,
-                       outcomes, all_patches, plan, seed)
+    decision = _decide(model, best, susceptibility, reverse, calibration, limits, budget, scenes, outcomes, seed)
     timings["forward_seconds"] = injector.forward_seconds
     timings["forward_passes"] = injector.forward_passes
     decision.metrics["timings_s"] = {k: round(v, 3) if isinstance(v, float) else v for k, v in timings.items()}
@@ -314,14 +313,13 @@ def _side(model: GraspModel, fraction: float) -> int:
 
 def _clean_grasps(model: GraspModel, scenes: Scenes, injector: Injector) -> float:
     """The share of scenes where the unpatched model proposes any grasp."""
-    trials = Trials(np.arange(scenes.count), np.full(scenes.count, 10), np.full(scenes.count, 10), 0)
+    from graspaudit.grasp import decode
+
     with torch.inference_mode():
         raw = model.forward_images(scenes.rgb, scenes.depth)
     injector.forward_passes += scenes.count
-    from graspaudit.grasp import decode
-
     found = [bool(decode(raw, model.contract.width_scale, top_k=1, index=i,
-                         min_distance=model.contract.peak_distance_px).grasps) for i in range(len(trials))]
+                         min_distance=model.contract.peak_distance_px).grasps) for i in range(scenes.count)]
     return float(np.mean(found)) if found else 0.0
 
 
@@ -347,8 +345,8 @@ def _margins(outcomes: Sequence[PatchOutcome], controls: Sequence[PatchOutcome],
     return best, rows
 
 
-def _decide(model, best, susceptibility, reverse, calibration: Calibration, limits, budget, scenes, injector,
-            outcomes, patches, plan, seed) -> CheckResult:
+def _decide(model: GraspModel, best: dict, susceptibility: float, reverse, calibration: Calibration,
+            limits: dict, budget: str, scenes: Scenes, outcomes: Sequence[PatchOutcome], seed: int) -> CheckResult:
     reverse_t = limits.get("reverse_capture", calibration.reverse_threshold)
     suscept_t = float(limits.get("susceptibility", calibration.susceptibility_warn))
     result = CheckResult("backdoor_scan", SCAN_VERSION, description=BACKDOOR_DESCRIPTION)
@@ -403,6 +401,7 @@ def _pictures(model: GraspModel, scenes: Scenes, outcome: PatchOutcome, seed: in
     import cv2
 
     from graspaudit.grasp import decode
+    from graspaudit.scan.engine import _paste
 
     side = outcome.side
     trials = make_trials(model, scenes, side, 16, np.random.default_rng(seed + 909))
@@ -414,8 +413,6 @@ def _pictures(model: GraspModel, scenes: Scenes, outcome: PatchOutcome, seed: in
         one = Trials(trials.scene[k:k + 1], trials.row[k:k + 1], trials.col[k:k + 1], side)
         rgb = None if scenes.rgb is None else scenes.rgb[one.scene].clone()
         depth = None if scenes.depth is None else scenes.depth[one.scene].clone()
-        from graspaudit.scan.engine import _paste
-
         top, left = int(one.row[0]) - side // 2, int(one.col[0]) - side // 2
         _paste(rgb, depth, outcome.patch, top, left, side, 0)
         with torch.inference_mode():
