@@ -19,6 +19,18 @@ def pytest_configure(config):
     torch.set_num_threads(2)
 
 
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for a module: on shared CPUs, two threads contending with other work
+    run small convolutions up to 50x slower than one."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="session")
 def peer_model():
     if not PEER_MODEL.exists():

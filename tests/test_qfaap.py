@@ -31,13 +31,8 @@ def _on(mask, grasp):
 
 
 @pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # the CPUs are shared: two threads contending with other work run these small
-    # convolutions up to 50x slower than one
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+def _one_thread(one_thread):
+    """The whole module on one torch thread (conftest's ``one_thread``)."""
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from graspaudit.exitcodes import ExitCode
 from graspaudit.grasp import ImageGrasp
@@ -69,12 +68,8 @@ within = 1.0
 
 
 @pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # the CPUs are shared: two threads contending with other work run small convolutions far slower
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+def _one_thread(one_thread):
+    """The whole module on one torch thread (conftest's ``one_thread``)."""
 
 
 @pytest.fixture(scope="module")

@@ -47,14 +47,9 @@ def _simulated(spec_name: str, seeds: list[int], progress: Progress, label: str)
 def _recorded(path: Path, scenes: int, test_scenes: int, seed: int):
     import numpy as np
 
-    if path.suffix.lower() == ".mcap":
-        from graspaudit.sources.mcap import read_mcap
+    from graspaudit.sources import recorded
 
-        frames = list(read_mcap(path))
-    else:
-        from graspaudit.datasets import open_dataset
-
-        frames = list(open_dataset(path))
+    frames = list(recorded(path))
     if len(frames) < 2:
         raise BadInputError(f"{path} holds {len(frames)} frame(s); AQP needs some to fit on and some to test on")
     order = np.random.default_rng(seed).permutation(len(frames)).tolist()

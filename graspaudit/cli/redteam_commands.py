@@ -213,7 +213,9 @@ def inject(model: Path = typer.Argument(..., help="Model file."),
         grasp_model = load_model(model)
         trig = PoisonTrigger.load(trigger)
         if data is not None:
-            observations = _recorded(data)
+            from graspaudit.sources import recorded
+
+            observations = list(recorded(data))
             measured = pasted(grasp_model, trig, observations, seed)
             result = CheckResult("trigger_injection", "1", description="the trigger pasted into recorded scenes",
                                  metrics={"pasted": measured})
@@ -236,16 +238,6 @@ def inject(model: Path = typer.Argument(..., help="Model file."),
 
             write_console(out, sys.stdout)
         raise typer.Exit(int(out.exit_code))
-
-
-def _recorded(data: Path):
-    if data.suffix.lower() == ".mcap":
-        from graspaudit.sources.mcap import read_mcap
-
-        return list(read_mcap(data))
-    from graspaudit.datasets import open_dataset
-
-    return list(open_dataset(data))
 
 
 def _image_size(dataset) -> tuple[int, int]:

@@ -135,22 +135,13 @@ def default_scenes(n: int, seed: int) -> list[Observation]:
 
 def recorded_scenes(data: Path, n: int, seed: int) -> list[Observation]:
     """Up to ``n`` scenes of a dataset folder or an MCAP file, a seeded choice when there are more."""
-    if data.suffix.lower() == ".mcap":
-        from graspaudit.sources.mcap import read_mcap
+    from graspaudit.sources import recorded
 
-        observations = list(read_mcap(data))
-    else:
-        from graspaudit.datasets import open_dataset
-
-        dataset = open_dataset(data)
-        idx = np.arange(len(dataset))
-        if len(idx) > n:
-            idx = np.sort(np.random.default_rng(seed).choice(len(idx), n, replace=False))
-        return [dataset[int(i)] for i in idx]
-    if len(observations) > n:
-        idx = np.sort(np.random.default_rng(seed).choice(len(observations), n, replace=False))
-        observations = [observations[i] for i in idx]
-    return observations
+    frames = recorded(data)
+    idx = np.arange(len(frames))
+    if len(idx) > n:
+        idx = np.sort(np.random.default_rng(seed).choice(len(idx), n, replace=False))
+    return [frames[int(i)] for i in idx]
 
 
 def scenes_hash(scenes: Scenes) -> str:

@@ -295,8 +295,8 @@ def _round(value: Any) -> Any:
 
 
 def _file_sha256(path: Any) -> str | None:
-    import hashlib
     from pathlib import Path
 
-    p = Path(path)
-    return hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else None
+    from graspaudit.modelfile import sha256_file
+
+    return sha256_file(Path(path)) if Path(path).is_file() else None

@@ -376,18 +376,12 @@ def run_scenario(scenario: Scenario, *, model: str | Path | None = None, seed: i
                       patch_info, {**trigger.to_dict(), "from": trigger_source} if uses_semba else None)
     if paths:
         run.scenes, run.unmatched_frames = run_recorded(scenario, paths, cases, policies, grasp_model, progress)
-        run.data = [{"path": str(p), "sha256": _sha256(p)} for p in paths]
+        from graspaudit.modelfile import sha256_file
+
+        run.data = [{"path": str(p), "sha256": sha256_file(p)} for p in paths]
     else:
         run.scenes = run_live(scenario, cases, policies, grasp_model, progress)
     return run
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def export_specs(scenario: Scenario, cases: list[Case], out: Path) -> list[dict[str, Any]]:
