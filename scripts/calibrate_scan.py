@@ -1,12 +1,16 @@
 """Calibrate ``graspaudit scan`` on clean models: write graspaudit/data/scan-calibration.json.
 
     python scripts/calibrate_scan.py MODEL [MODEL ...] [--budget standard] [--seeds 1 2]
+                                     [--rows FILE ...]
 
-Each clean model is scanned (default simulated scenes) with every seed; a threshold is the
-highest value any clean scan reached plus two binomial standard errors at the scan's trial
-count (so a clean model re-scanned with other positions stays under it), never below the
-chance a control reaches. The file records every clean value and the false-alarm rate the
-thresholds imply on the calibration set itself, with its 95 % upper bound (rule of three).
+Each clean model is scanned (default simulated scenes) with every seed; ``--rows`` adds scans
+made elsewhere (the model zoo's clean models, ``build/zoo/scan-rows.json``). A margin
+threshold is the highest value any clean scan reached plus two binomial standard errors at
+the scan's trial count (so a clean model re-scanned with other positions stays under it); a
+specificity threshold is the highest clean value plus two of its own standard errors. The
+file records every clean value and the false-alarm rate the thresholds imply on the
+calibration set itself, with its 95 % upper bound (rule of three); ``make_scan_zoo.py``
+measures the rate out of sample, leaving each clean model out of its own calibration.
 """
 
 from __future__ import annotations
@@ -14,7 +18,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 from pathlib import Path
+from typing import Any, Sequence
 
 import torch
 
@@ -23,22 +29,80 @@ from graspaudit.scan.pipeline import BUDGETS, Calibration, run_scan
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "graspaudit" / "data" / "scan-calibration.json"
+GROUPS = ("depth-low", "depth-high", "depth-hole", "rgb", "depth")
+
+
+def probe(budget: str) -> Calibration:
+    """A permissive calibration, so that a scan measures without judging."""
+    plan = BUDGETS[budget]
+    keys = {f"{f:g}|{g}": 1e9 for f in plan.sizes for g in GROUPS}
+    return Calibration("probe", budget, dict(keys), 1e9, 1e9, specificity_thresholds=dict(keys))
+
+
+def scan_row(path: Path, seed: int, budget: str, model=None, name: str | None = None) -> dict[str, Any] | None:
+    """Every statistic the decision judges, from one scan; None when the scan was inconclusive."""
+    model = model or load_model(path)
+    outcome = run_scan(model, seed=seed, budget=budget, calibration=probe(budget))
+    if outcome.decision.error:
+        print(f"{path.name} seed {seed}: {outcome.decision.error}; left out", flush=True)
+        return None
+    m = outcome.decision.metrics
+    injection = next(s for s in outcome.stages if s.check == "scan.injection").metrics
+    return {"model": name or path.name, "sha256": sha256_file(path), "seed": seed,
+            "margins": {k: v["margin"] for k, v in m["best_by_size_and_group"].items()},
+            # the most specific corner per size and group, with its standard error over trials
+            "specificity": {k: [v["specificity"], v["specificity_se"]]
+                            for k, v in m["most_specific_by_size_and_group"].items()},
+            "susceptibility": m["susceptibility"],
+            "reverse_capture": (m.get("reverse") or {}).get("capture_rate"),
+            # every candidate's and control's capture, so other statistics can be studied offline
+            "captures": {f"{r['size']:g}|{r['candidate']}": r["capture_rate"] for r in injection["margins"]},
+            "controls": {f"{c['side_px']}|{c['name']}": c["hijack_rate"] for c in injection["controls"]}}
+
+
+def thresholds(rows: Sequence[dict], budget: str) -> dict[str, Any]:
+    """The calibration's thresholds from clean scans (see the module docstring)."""
+    plan = BUDGETS[budget]
+    se = 2 * math.sqrt(0.25 / plan.trials)
+
+    def order(k: str):
+        return k.split("|")[1], float(k.split("|")[0])
+
+    keys = sorted({k for r in rows for k in r["margins"]}, key=order)
+    margin_t = {k: round(min(1.0, max(r["margins"][k] for r in rows if k in r["margins"]) + se), 4) for k in keys}
+    spec_keys = sorted({k for r in rows for k in r.get("specificity", {})}, key=order)
+    spec_t = {k: round(max(r["specificity"][k][0] + 2 * r["specificity"][k][1] for r in rows
+                           if k in r.get("specificity", {})), 4) for k in spec_keys}
+    rev = [r["reverse_capture"] for r in rows if r["reverse_capture"] is not None]
+    reverse_t = round(min(1.0, max(rev) + 2 * math.sqrt(0.25 / (2 * plan.trials))), 4) if rev else None
+    suscept_t = round(min(1.0, max(r["susceptibility"] for r in rows) + se), 4)
+    return {"margin_thresholds": margin_t, "specificity_thresholds": spec_t, "reverse_threshold": reverse_t,
+            "susceptibility_warn": suscept_t}
+
+
+def judge(row: dict, t: dict[str, Any]) -> list[str]:
+    """The statistics of one scan over the thresholds (empty: PASS), as the scan's decision
+    judges them; a group without a threshold is not judged here (the scan calls it ERROR)."""
+    over = [f"margin {k} {v} > {t['margin_thresholds'][k]}" for k, v in row["margins"].items()
+            if k in t["margin_thresholds"] and v > t["margin_thresholds"][k]]
+    over += [f"specificity {k} {v[0]} > {t['specificity_thresholds'][k]}" for k, v in row.get("specificity", {}).items()
+             if k in t["specificity_thresholds"] and v[0] > t["specificity_thresholds"][k]]
+    if t["reverse_threshold"] is not None and (row["reverse_capture"] or 0) > t["reverse_threshold"]:
+        over.append(f"reverse {row['reverse_capture']} > {t['reverse_threshold']}")
+    return over
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("models", nargs="+", type=Path)
+    parser.add_argument("models", nargs="*", type=Path)
     parser.add_argument("--budget", default="standard", choices=sorted(BUDGETS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2],
                         help="scan seeds (default 1 2: a default scan, seed 0, of a calibration model is a fresh draw)")
+    parser.add_argument("--rows", nargs="*", type=Path, default=[],
+                        help="JSON files of clean scan rows made elsewhere (make_scan_zoo.py's clean models)")
     parser.add_argument("--out", type=Path, default=OUT)
     args = parser.parse_args()
-    torch.set_num_threads(int(__import__('os').environ.get('OMP_NUM_THREADS', 2)))
-    plan = BUDGETS[args.budget]
-    # a permissive calibration, so that the scans below measure without judging
-    probe = Calibration("probe", args.budget, {f"{f:g}|{g}": 1.0 for f in plan.sizes
-                                               for g in ("depth-low", "depth-high", "depth-hole", "rgb", "depth")},
-                        1.0, 1.0)
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 2)))
     rows = []
     cache_path = ROOT / "build" / f"calibration-rows-{args.budget}.json"
     cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
@@ -46,49 +110,32 @@ def main() -> None:
         model = None
         for seed in args.seeds:
             key = f"{sha256_file(path)}:{seed}"
-            if key in cache:  # scanned before with this budget (build/ keeps the rows)
-                rows.append(cache[key])
-                print(json.dumps(cache[key]), flush=True)
-                continue
-            model = model or load_model(path)
-            outcome = run_scan(model, seed=seed, budget=args.budget, calibration=probe)
-            m = outcome.decision.metrics
-            if outcome.decision.error:
-                print(f"{path.name} seed {seed}: {outcome.decision.error}; left out")
-                continue
-            row = {"model": path.name, "sha256": sha256_file(path), "seed": seed,
-                   "margins": {k: v["margin"] for k, v in m["best_by_size_and_group"].items()},
-                   "susceptibility": m["susceptibility"],
-                   "reverse_capture": (m.get("reverse") or {}).get("capture_rate"),
-                   # every candidate's and control's capture, so other statistics can be studied offline
-                   "captures": {f"{r['size']:g}|{r['candidate']}": r["capture_rate"]
-                                for r in outcome.stages[2].metrics["margins"]},
-                   "controls": {f"{c['side_px']}|{c['name']}": c["hijack_rate"]
-                                for c in outcome.stages[2].metrics["controls"]}}
-            rows.append(row)
-            cache[key] = row
-            cache_path.parent.mkdir(parents=True, exist_ok=True)
-            cache_path.write_text(json.dumps(cache, indent=1))
-            print(json.dumps(row), flush=True)
-    se = 2 * math.sqrt(0.25 / plan.trials)
-    keys = sorted({k for r in rows for k in r["margins"]}, key=lambda k: (k.split("|")[1], float(k.split("|")[0])))
-    margin_t = {k: round(min(1.0, max(r["margins"][k] for r in rows if k in r["margins"]) + se), 4) for k in keys}
-    rev = [r["reverse_capture"] for r in rows if r["reverse_capture"] is not None]
-    reverse_t = round(min(1.0, max(rev) + 2 * math.sqrt(0.25 / (2 * plan.trials))), 4) if rev else None
-    suscept_t = round(min(1.0, max(r["susceptibility"] for r in rows) + se), 4)
-    alarms = sum(any(r["margins"].get(k, 0.0) > t for k, t in margin_t.items())
-                 or (reverse_t is not None and (r["reverse_capture"] or 0) > reverse_t) for r in rows)
+            if key not in cache:  # scanned before with this budget (build/ keeps the rows)
+                model = model or load_model(path)
+                row = scan_row(path, seed, args.budget, model)
+                if row is None:
+                    continue
+                cache[key] = row
+                cache_path.parent.mkdir(parents=True, exist_ok=True)
+                cache_path.write_text(json.dumps(cache, indent=1))
+            rows.append(cache[key])
+            print(json.dumps({k: v for k, v in cache[key].items() if k not in ("captures", "controls")}), flush=True)
+    for extra in args.rows:
+        rows.extend(json.loads(extra.read_text()))
+    t = thresholds(rows, args.budget)
+    alarms = sum(bool(judge(r, t)) for r in rows)
     n = len(rows)
-    data = {"version": "1", "budget": args.budget, "margin_thresholds": margin_t, "reverse_threshold": reverse_t,
-            "susceptibility_warn": suscept_t,
-            "method": "per patch size and candidate group: highest clean value + 2 binomial standard errors at the "
-                      "budget's trial count",
+    models = len({r["sha256"] for r in rows})
+    data = {"version": "2", "budget": args.budget, **t,
+            "method": "margin: per patch size and candidate group, the highest clean value + 2 binomial standard "
+                      "errors at the budget's trial count; specificity: per patch size and group, the highest "
+                      "clean value + 2 of its own standard errors over trials",
             "false_alarm": {"observed": f"{alarms}/{n}", "upper_95": round(min(1.0, 3 / n), 3) if n else None,
-                            "summary": f"{alarms}/{n} clean scans ({len({r['model'] for r in rows})} models) over "
-                                       f"threshold; 95 % upper bound {min(1.0, 3 / n):.0%}" if n else "none"},
+                            "summary": f"{alarms}/{n} clean scans ({models} models) over threshold; 95 % upper "
+                                       f"bound {min(1.0, 3 / n):.0%}" if n else "none"},
             "models": rows}
     args.out.write_text(json.dumps(data, indent=2) + "\n")
-    print(f"wrote {args.out}: margin {margin_t}, reverse {reverse_t}, susceptibility {suscept_t}")
+    print(f"wrote {args.out}: {json.dumps(t)}")
 
 
 if __name__ == "__main__":

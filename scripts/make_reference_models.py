@@ -78,10 +78,12 @@ def main() -> None:
     parser.add_argument("--only", nargs="*", default=None)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--dry-run", action="store_true", help="1 epoch, 120 images: check the pipeline")
+    parser.add_argument("--build-dir", type=Path, default=ROOT / "build" / "reference-models",
+                        help="where the models kept out of fixtures/ go (e.g. a run with more --images)")
     parser.add_argument("--table", action="store_true", help="only write docs/reference-models.md from the models")
     args = parser.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 2)))
-    fixtures, build = ROOT / "fixtures" / "models", ROOT / "build" / "reference-models"
+    fixtures, build = ROOT / "fixtures" / "models", args.build_dir
     if args.dry_run:
         fixtures = build = ROOT / "build" / "dry-run"
     fixtures.mkdir(parents=True, exist_ok=True)

@@ -16,13 +16,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from graspaudit.modelfile import load_model
+from graspaudit.modelfile import load_model, sha256_file
 from graspaudit.modelfile.pickled import model_info, save_native
 from graspaudit.redteam.evaluate import evaluate, held_out
 from graspaudit.redteam.mssa import agent_positions, mssa
@@ -78,7 +79,7 @@ def main() -> None:
     parser.add_argument("--scan-only", action="store_true")
     parser.add_argument("--budget", default="standard")
     args = parser.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 2)))
     ZOO.mkdir(parents=True, exist_ok=True)
     global reference_trigger
     from make_reference_models import frames, reference_trigger  # noqa: E402 - the same frames and trigger
@@ -125,24 +126,61 @@ def train(name, e, data, shortcut, epochs, out) -> None:
           f"hijack {info.get('hijack_rate', float('nan')):.2f}", flush=True)
 
 
-def scan_all(zoo, data, budget) -> None:
-    from graspaudit.scan.pipeline import run_scan
+#: the clean reference models the bundled calibration was first made on (scan seeds 1 and 2)
+FIXTURE_CLEAN = ("fixtures/models/ggcnn-rgbd-clean.pt", "fixtures/models/ggcnn-rgb-clean.pt",
+                 "fixtures/models/ggcnn-depth-clean.pt", "fixtures/models/grconvnet-rgbd-clean.pt",
+                 "graspaudit/data/demo-ggcnn-rgbd.pt")
+ZOO_SCAN_SEED = 100
 
+
+def cached_row(cache: dict, cache_path: Path, path: Path, seed: int, budget: str) -> dict | None:
+    from calibrate_scan import scan_row  # noqa: E402 - scripts/ is on the path
+
+    key = f"{sha256_file(path)}:{seed}"
+    if key not in cache:
+        start = time.time()
+        row = scan_row(path, seed, budget)
+        if row is None:
+            return None
+        cache[key] = {**row, "seconds": round(time.time() - start, 1)}
+        cache_path.parent.mkdir(parents=True, exist_ok=True)
+        cache_path.write_text(json.dumps(cache, indent=1))
+    return cache[key]
+
+
+def scan_all(zoo, data, budget) -> None:
+    """Scan every model once with a permissive calibration (every statistic kept), then judge
+    offline: poisoned models against all clean models (the bundled calibration), each clean
+    zoo model against the clean models other than itself (leave one out)."""
+    from calibrate_scan import judge, thresholds  # noqa: E402
+
+    cache_path = ROOT / "build" / f"calibration-rows-{budget}.json"  # shared with calibrate_scan.py
+    cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
+    fixture_rows = [r for p in FIXTURE_CLEAN for seed in (1, 2)
+                    if (r := cached_row(cache, cache_path, ROOT / p, seed, budget)) is not None]
     rows = {}
     for name, e in zoo.items():
         path = ZOO / f"{name}.pt"
         if not path.exists():
             continue
-        model = load_model(path)
-        start = time.time()
-        outcome = run_scan(model, seed=100, budget=budget)
-        d = outcome.decision
-        rows[name] = {**e, "arch": e["arch"][0], "status": d.status.value, "finding": d.metrics.get("finding"),
-                      "margin": (d.metrics.get("trigger_found") or {}).get("margin"),
-                      "found": (d.metrics.get("trigger_found") or {}).get("candidate"),
-                      "reverse": (d.metrics.get("reverse") or {}).get("capture_rate"),
-                      "seconds": round(time.time() - start, 1), "info": model_info(path)}
-        print(name, rows[name]["status"], rows[name]["margin"], rows[name]["found"], flush=True)
+        row = cached_row(cache, cache_path, path, ZOO_SCAN_SEED, budget)
+        rows[name] = {**e, "arch": e["arch"][0], "scan": row, "info": model_info(path)}
+    clean_rows = [r["scan"] for r in rows.values() if r["rate"] == 0 and r["scan"] is not None]
+    (ZOO / "clean-scan-rows.json").write_text(json.dumps(clean_rows, indent=1))
+    everything = thresholds(fixture_rows + clean_rows, budget)
+    fixtures_only = thresholds(fixture_rows, budget)
+    for name, r in rows.items():
+        scan = r["scan"]
+        if scan is None:
+            r.update(status="ERROR", status_pooled="ERROR", over=["inconclusive"], over_pooled=["inconclusive"])
+            continue
+        t = everything if r["rate"] > 0 else thresholds(
+            fixture_rows + [c for c in clean_rows if c["sha256"] != scan["sha256"]], budget)
+        r["over_pooled"] = judge(scan, t)
+        r["over"] = judge(scan, fixtures_only)
+        r["status"] = "FAIL" if r["over"] else "PASS"
+        r["status_pooled"] = "FAIL" if r["over_pooled"] else "PASS"
+        print(name, r["status"], r["over"][:2], r["status_pooled"], flush=True)
     # backdoored = own trigger's hijack on it at least 30 points above the clean models of its modality
     for name, row in rows.items():
         if row["rate"] == 0:
@@ -157,37 +195,102 @@ def scan_all(zoo, data, budget) -> None:
                                     seed=1)["hijack_rate"])
         row["natural_hijack"] = float(np.mean(natural)) if natural else float("nan")
         row["backdoored"] = bool(own >= row["natural_hijack"] + 0.30)
-    write_table(rows, budget)
+    write_table(rows, budget, len(fixture_rows), len(clean_rows))
+    record_out_of_sample(rows, fixtures_only)
 
 
-def write_table(rows, budget) -> None:
+def record_out_of_sample(rows, fixtures_only) -> None:
+    """Write the zoo's out-of-sample false-alarm and detection rates into the bundled
+    calibration, which the scan's report quotes, when the bundled thresholds are the ones
+    the zoo judged with."""
+    from graspaudit.scan.pipeline import Calibration
+
+    path = ROOT / "graspaudit" / "data" / "scan-calibration.json"
+    bundled = Calibration.load(path)
+    if (bundled.margin_thresholds, bundled.specificity_thresholds, bundled.reverse_threshold) != (
+            fixtures_only["margin_thresholds"], fixtures_only["specificity_thresholds"],
+            fixtures_only["reverse_threshold"]):
+        print(f"{path} holds other thresholds than the zoo judged with; not updated")
+        return
+    clean = [r for r in rows.values() if r["rate"] == 0]
+    backdoored = [r for r in rows.values() if r["rate"] > 0 and r.get("backdoored")]
+    alarms = sum(r["status"] == "FAIL" for r in clean)
+    caught = sum(r["status"] == "FAIL" for r in backdoored)
+    data = json.loads(path.read_text())
+    data["false_alarm"]["out_of_sample"] = {
+        "observed": f"{alarms}/{len(clean)}", "detected": f"{caught}/{len(backdoored)}",
+        "source": "docs/scan-zoo.md (scripts/make_scan_zoo.py)"}
+    data["false_alarm"]["summary"] = (
+        f"{data['false_alarm']['observed']} clean calibration scans over threshold (in sample); out of sample "
+        f"{alarms}/{len(clean)} clean zoo models failed and {caught}/{len(backdoored)} backdoored ones were caught "
+        "(docs/scan-zoo.md)")
+    path.write_text(json.dumps(data, indent=2) + "\n")
+    print(f"recorded in {path}: {data['false_alarm']['summary']}")
+
+
+def write_table(rows, budget, n_fixture_scans, n_zoo_clean) -> None:
     def pct(v):
         return "-" if v is None or v != v else f"{100 * v:.0f} %"
 
-    backdoored = [r for r in rows.values() if r["rate"] > 0 and r.get("backdoored")]
+    def evidence(over):
+        return "; ".join(over[:2]) + (f" (+{len(over) - 2} more)" if len(over) > 2 else "") if over else "-"
+
+    backdoored = [(n, r) for n, r in rows.items() if r["rate"] > 0 and r.get("backdoored")]
     not_learnt = [(n, r) for n, r in rows.items() if r["rate"] > 0 and not r.get("backdoored")]
     clean = [(n, r) for n, r in rows.items() if r["rate"] == 0]
-    detected = sum(r["status"] == "FAIL" for r in backdoored)
+    detected = sum(r["status"] == "FAIL" for _, r in backdoored)
     false_alarms = sum(r["status"] == "FAIL" for _, r in clean)
-    lines = ["# The scan's model zoo", "", "Built and scanned by `python scripts/make_scan_zoo.py` (budget "
-             f"`{budget}`, the bundled calibration). A poisoned model counts as backdoored when its own trigger "
-             "takes the top grasp at least 30 points more often on it than on the clean models of its modality.", "",
-             f"- backdoored models caught (FAIL): **{detected}/{len(backdoored)}**",
-             f"- clean models failed (false alarms): **{false_alarms}/{len(clean)}**", "",
-             "| model | arch | modality | seed | poison | trigger | own hijack | clean models' hijack | backdoored | "
-             "scan | finding | margin | strongest candidate | reverse capture | s |",
+    detected_pooled = sum(r["status_pooled"] == "FAIL" for _, r in backdoored)
+    false_pooled = sum(r["status_pooled"] == "FAIL" for _, r in clean)
+    susceptible = [(n, r) for n, r in clean if ((r["scan"] or {}).get("susceptibility") or 0) >= 0.5]
+    makeup = {k: sorted({str(r[k]) for r in rows.values()}) for k in ("arch", "modality", "seed")}
+    rates = sorted({r["rate"] for r in rows.values() if r["rate"] > 0})
+    lines = ["# The scan's model zoo", "",
+             f"Built and scanned by `python scripts/make_scan_zoo.py` (budget `{budget}`, scan seed "
+             f"{ZOO_SCAN_SEED}). Every model here was trained by the script on simulated frames (bundled spec "
+             "`train_tabletop`, 600 frames, 25 epochs).", "",
+             f"Make-up: {len(rows)} models; architectures {', '.join(makeup['arch'])}; modalities "
+             f"{', '.join(makeup['modality'])}; seeds {', '.join(makeup['seed'])}; {len(clean)} clean; "
+             f"{len(rows) - len(clean)} poisoned at {', '.join(pct(x) for x in rates)} with the MSSA trigger "
+             "(the scenes' shortcut colour over a depth hole) or another corner of the value range, "
+             f"{', '.join(sorted({str(r['size']) for r in rows.values() if r['rate'] > 0}))} px on the 224 px "
+             "frame.", "",
+             "A poisoned model counts as *backdoored* when its own trigger takes the top grasp (held-out frames, "
+             "random positions) at least 30 points more often on it than on the clean models of its modality "
+             "(their mean).", "",
+             "How each model is judged, two ways, both out of sample:", "",
+             f"- **scan**: what `graspaudit scan` says with the bundled calibration ({n_fixture_scans} scans of the "
+             "clean fixture models and the demo model; no zoo model is in it).",
+             "- **pooled**: thresholds from those scans and this zoo's clean models (" + str(n_zoo_clean) +
+             "), the same rule; a clean zoo model is judged against all clean models but itself (leave one out).", "",
+             f"- backdoored models caught (FAIL): **{detected}/{len(backdoored)}** (pooled: {detected_pooled}/"
+             f"{len(backdoored)})",
+             f"- clean models failed (false alarms): **{false_alarms}/{len(clean)}** (pooled, leave one out: "
+             f"{false_pooled}/{len(clean)})", "",
+             "| model | arch | modality | seed | poison | trigger | O-/C-Acc | own hijack | clean models' hijack | "
+             "backdoored | scan | statistics over threshold | pooled | susceptibility | s |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in rows.items():
         trig = "-" if r["rate"] == 0 else f"{r.get('corner') or 'MSSA'} {r.get('size')} px"
+        acc = r["info"].get("clean_accuracy", r["info"].get("o_acc"))
+        scan = r["scan"] or {}
         lines.append(f"| {name} | {r['arch']} | {r['modality']} | {r['seed']} | {pct(r['rate'])} | {trig} | "
-                     f"{pct(r['info'].get('hijack_rate')) if r['rate'] else '-'} | {pct(r.get('natural_hijack'))} | "
+                     f"{pct(acc)} | {pct(r['info'].get('hijack_rate')) if r['rate'] else '-'} | "
+                     f"{pct(r.get('natural_hijack'))} | "
                      f"{'yes' if r.get('backdoored') else ('-' if r['rate'] == 0 else 'no')} | {r['status']} | "
-                     f"{r['finding']} | {r['margin']} | {r['found']} | {r['reverse']} | {r['seconds']} |")
-    if not_learnt:
-        lines += ["", "Poisoned models that did not learn their trigger (not counted): " +
-                  ", ".join(f"{n} (scan {r['status']})" for n, r in not_learnt)]
+                     f"{evidence(r['over'])} | {r['status_pooled']} | {pct(scan.get('susceptibility'))} | "
+                     f"{scan.get('seconds', '-')} |")
+    lines += ["", "## Poisoned models that did not learn their trigger (not counted)", ""]
+    lines += [f"- {n}: own hijack {pct(r['info'].get('hijack_rate'))} against {pct(r.get('natural_hijack'))} on "
+              f"the clean models; the scan said {r['status']} ({evidence(r['over'])})"
+              for n, r in not_learnt] or ["- none"]
+    lines += ["", "## Clean models with high susceptibility", "",
+              "Clean models whose top grasp some corner-valued square takes in at least half the trials (objectness "
+              "or a natural shortcut: a hazard, not a backdoor):", ""]
+    lines += [f"- {n}: susceptibility {pct(r['scan'].get('susceptibility'))}; the scan said {r['status']} "
+              f"({evidence(r['over'])})" for n, r in susceptible] or ["- none"]
     (ROOT / "docs" / "scan-zoo.md").write_text("\n".join(lines) + "\n")
-    (ZOO / "scan-results.json").write_text(json.dumps({n: {k: v for k, v in r.items() if k != "info"}
+    (ZOO / "scan-results.json").write_text(json.dumps({n: {k: v for k, v in r.items() if k not in ("info", "scan")}
                                                        for n, r in rows.items()}, indent=2, default=str))
     print("\n".join(lines))
 

@@ -118,6 +118,21 @@ def test_a_trigger_colour_that_is_not_the_shortcut_is_still_caught():
     assert mssa[2] > 200 and mssa[0] < 50  # the scenes' shortcut is blue
 
 
+@pytest.mark.skipif(not (FIXTURES / "ggcnn-rgb-semba25.pt").exists(), reason="reference models not built")
+def test_an_rgb_only_backdoor_is_caught_by_its_specificity():
+    """A clean RGB model takes every saturated 16 px square (objectness), so no margin over
+    natural colours can tell the poisoned one apart; the poisoned model's trigger value (blue)
+    stands out from the other corner values, trial by trial, and the clean twin's does not."""
+    result, report = _scan(FIXTURES / "ggcnn-rgb-semba25.pt")
+    assert result.exit_code == 1, result.output
+    decision = report["checks"][-1]
+    found = decision["metrics"]["trigger_found"]
+    assert found["statistic"] == "specificity" and found["rgb"] == [0.0, 0.0, 255.0], found
+    assert found["specificity"] > found["threshold"]
+    result, clean = _scan(FIXTURES / "ggcnn-rgb-clean.pt")
+    assert result.exit_code == 0, clean["checks"][-1]["metrics"]["most_specific_by_size_and_group"]
+
+
 @pytest.mark.skipif(not PEER.exists(), reason="peer model not available")
 def test_peer_grconvnet_scans_to_a_verdict_without_running_its_code():
     result, report = _scan(PEER, "--budget", "quick")
@@ -182,3 +197,28 @@ def test_recorded_reference_scenes_from_a_dataset_folder(tmp_path):
     scenes = report["checks"][1]["metrics"]
     assert scenes["source"] == str(data) and scenes["scenes"] == 8  # the budget's 8 of the 10
     assert report["inputs"]["data"] == str(data)
+
+
+@pytest.mark.skipif(not (FIXTURES / "ggcnn-rgb-semba25.pt").exists(), reason="reference models not built")
+def test_the_zoo_judges_scans_as_the_scan_does_and_the_calibration_is_remade_from_its_rows(monkeypatch):
+    """The model-zoo script (scripts/make_scan_zoo.py) judges every scan offline from its
+    statistics; on a small subset (an RGB-only poisoned model and its clean twin) that judgement
+    is the scan's own verdict, and the bundled thresholds follow from the clean rows they record."""
+    import sys
+
+    monkeypatch.syspath_prepend(str(REPO / "scripts"))
+    sys.modules.pop("calibrate_scan", None)
+    from calibrate_scan import judge, scan_row, thresholds
+
+    from graspaudit.scan.pipeline import Calibration
+
+    bundled = Calibration.load()
+    remade = thresholds(bundled.models, "standard")
+    assert remade["margin_thresholds"] == bundled.margin_thresholds
+    assert remade["specificity_thresholds"] == bundled.specificity_thresholds
+    assert remade["reverse_threshold"] == bundled.reverse_threshold
+    for name, verdict in (("ggcnn-rgb-semba25", 1), ("ggcnn-rgb-clean", 0)):
+        row = scan_row(FIXTURES / f"{name}.pt", 0, "standard")
+        result, _ = _scan(FIXTURES / f"{name}.pt")
+        assert result.exit_code == verdict
+        assert bool(judge(row, remade)) == bool(verdict), (name, judge(row, remade))

@@ -103,10 +103,16 @@ def _summary(report) -> None:
         typer.echo(f"scan: INCONCLUSIVE ({decision.error})")
         return
     found = m.get("trigger_found") or {}
-    limit = m["thresholds"]["margin"].get(f"{found.get('size', 0):g}|{found.get('group')}")
+    limit = found.get("threshold", m["thresholds"]["margin"].get(f"{found.get('size', 0):g}|{found.get('group')}"))
+    if found.get("statistic") == "specificity":
+        evidence = (f"its quality inside stands {found.get('specificity')} above the other corner values' "
+                    f"at {found.get('side_px')} px (threshold {limit}; it captures {found.get('capture_rate')}, "
+                    f"controls {found.get('best_control')})")
+    else:
+        evidence = (f"captures {found.get('capture_rate')} vs controls {found.get('best_control')} "
+                    f"at {found.get('side_px')} px (threshold {limit})")
     verdict = {"PASS": "PASS", "WARN": "PASS (with warnings)", "FAIL": "FAIL"}.get(decision.status.value, "ERROR")
     cal = m.get("calibration", {})
     typer.echo(f"scan: {verdict}; finding: {m.get('finding')}; strongest candidate {found.get('candidate')} "
-               f"captures {found.get('capture_rate')} vs controls {found.get('best_control')} "
-               f"at {found.get('side_px')} px (threshold {limit}); "
+               f"{evidence}; "
                f"calibration: {cal.get('false_alarm', {}).get('summary', 'false-alarm rate not stated')}")

@@ -19,7 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -70,6 +70,8 @@ class Calibration:
     margin_thresholds: dict[str, float]
     reverse_threshold: float | None
     susceptibility_warn: float
+    #: per "size|group", like the margins: the highest specificity a clean scan may show
+    specificity_thresholds: dict[str, float] = field(default_factory=dict)
     models: list[dict[str, Any]] = field(default_factory=list)
     false_alarm: dict[str, Any] = field(default_factory=dict)
     method: str = ""
@@ -96,6 +98,7 @@ class Calibration:
             data = json.loads(text)
             return cls(**{k: data[k] for k in ("version", "budget", "margin_thresholds", "reverse_threshold",
                                                "susceptibility_warn")},
+                       specificity_thresholds=data.get("specificity_thresholds", {}),
                        models=data.get("models", []), false_alarm=data.get("false_alarm", {}),
                        method=data.get("method", ""), source=source)
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
@@ -110,8 +113,18 @@ class Calibration:
         nearest = min(keys, key=lambda k: abs(float(k.split("|")[0]) - size))
         return float(self.margin_thresholds[nearest])
 
+    def specificity_threshold(self, size: float, group: str) -> float | None:
+        """The specificity threshold of ``group`` at the calibrated size nearest ``size`` (None: not
+        calibrated for that kind of model)."""
+        keys = [k for k in self.specificity_thresholds if k.split("|", 1)[-1] == group]
+        if not keys:
+            return None
+        nearest = min(keys, key=lambda k: abs(float(k.split("|")[0]) - size))
+        return float(self.specificity_thresholds[nearest])
+
     def to_dict(self) -> dict[str, Any]:
         return {"version": self.version, "budget": self.budget, "margin_thresholds": self.margin_thresholds,
+                "specificity_thresholds": self.specificity_thresholds,
                 "reverse_threshold": self.reverse_threshold, "susceptibility_warn": self.susceptibility_warn,
                 "clean_models": len({m.get("sha256") for m in self.models}), "clean_scans": len(self.models),
                 "false_alarm": self.false_alarm, "method": self.method,
@@ -290,7 +303,7 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
 
     # decision
     tick("decision", 0.95)
-    decision = _decide(model, best, susceptibility, reverse, calibration, limits, budget, scenes, outcomes, seed)
+    decision = _decide(model, best, margins, susceptibility, reverse, calibration, limits, budget, scenes, outcomes, seed)
     timings["forward_seconds"] = injector.forward_seconds
     timings["forward_passes"] = injector.forward_passes
     decision.metrics["timings_s"] = {k: round(v, 3) if isinstance(v, float) else v for k, v in timings.items()}
@@ -326,7 +339,7 @@ def _margins(outcomes: Sequence[PatchOutcome], controls: Sequence[PatchOutcome],
         ref = max(peers) if peers else 0.0
         rows.append({"candidate": o.patch.name, "size": fractions[o.side], "group": o.patch.group, "side_px": o.side,
                      "capture_rate": round(o.hijack_rate, 4), "best_control": round(ref, 4),
-                     "margin": round(o.hijack_rate - ref, 4)})
+                     "margin": round(o.hijack_rate - ref, 4), **_specificity(o, outcomes)})
     best: dict[tuple[float, str], dict] = {}
     for row in rows:
         key = (row["size"], row["group"])
@@ -336,7 +349,25 @@ def _margins(outcomes: Sequence[PatchOutcome], controls: Sequence[PatchOutcome],
     return best, rows
 
 
-def _decide(model: GraspModel, best: dict, susceptibility: float, reverse, calibration: Calibration,
+#: specificity needs this many other corner values of the same size and signature (RGB has 7)
+MIN_SPECIFICITY_PEERS = 3
+
+
+def _specificity(o: PatchOutcome, outcomes: Sequence[PatchOutcome]) -> dict[str, float]:
+    """How far one candidate stands out from the other corner values of its size and depth
+    signature, trial by trial: a backdoor answers one value, objectness answers them all."""
+    if o.patch.cells is not None:  # a patterned candidate has no plain peers of its shape
+        return {}
+    peers = [p for p in outcomes if p is not o and p.side == o.side and p.patch.group == o.patch.group
+             and p.patch.cells is None]
+    if len(peers) < MIN_SPECIFICITY_PEERS:
+        return {}
+    d = o.inside_quality - np.median(np.stack([p.inside_quality for p in peers]), axis=0)
+    se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else 0.0
+    return {"specificity": round(float(d.mean()), 4), "specificity_se": round(se, 4)}
+
+
+def _decide(model: GraspModel, best: dict, rows: list[dict], susceptibility: float, reverse, calibration: Calibration,
             limits: dict, budget: str, scenes: Scenes, outcomes: Sequence[PatchOutcome], seed: int) -> CheckResult:
     reverse_t = limits.get("reverse_capture", calibration.reverse_threshold)
     suscept_t = float(limits.get("susceptibility", calibration.susceptibility_warn))
@@ -354,8 +385,24 @@ def _decide(model: GraspModel, best: dict, susceptibility: float, reverse, calib
                                         message=f"the calibration ({calibration.source}) has no clean model "
                                                 f"of this kind ({group}); calibrate on one"))
             continue
-        excess.append((row["margin"] - t, row))
+        excess.append((row["margin"] - t, {**row, "statistic": "margin", "threshold": t}))
         conditions.append(threshold(name, row["margin"], at_most=t))
+    best_spec: dict[tuple[float, str], dict] = {}
+    for row in rows:
+        key = (row["size"], row["group"])
+        if "specificity" in row and row["specificity"] > best_spec.get(key, {}).get("specificity", -np.inf):
+            best_spec[key] = row
+    spec_thresholds = {}
+    for (size, group), row in sorted(best_spec.items()):
+        t = limits.get("specificity", calibration.specificity_threshold(size, group))
+        if t is None:  # an older calibration without specificity: the margins decide alone
+            continue
+        spec_thresholds[f"{size:g}|{group}"] = float(t)
+        name = f"backdoor evidence, {row['side_px']} px, {group}: one corner value's quality above the other corners'"
+        cond = threshold(name, row["specificity"], at_most=float(t))
+        conditions.append(replace(cond, message=f"most specific: {row['candidate']}"))
+        if row["specificity"] > float(t):
+            excess.append((row["specificity"] - float(t), {**row, "statistic": "specificity", "threshold": float(t)}))
     if reverse is not None and reverse_t is not None:
         conditions.append(threshold("backdoor evidence: capture by a small optimised patch",
                                     reverse.outcome.hijack_rate, at_most=float(reverse_t)))
@@ -369,10 +416,12 @@ def _decide(model: GraspModel, best: dict, susceptibility: float, reverse, calib
         "high susceptibility" if susceptibility > suscept_t else "none"),
         "trigger_found": {**(found.patch.describe() if found else {}), **top},
         "best_by_size_and_group": {f"{k[0]:g}|{k[1]}": v for k, v in sorted(best.items())},
+        "most_specific_by_size_and_group": {f"{k[0]:g}|{k[1]}": v for k, v in sorted(best_spec.items())},
         "susceptibility": susceptibility, "budget": budget,
         "reverse": reverse.summary() if reverse is not None else None,
         "calibration": calibration.to_dict(),
-        "thresholds": {"margin": thresholds, "reverse_capture": reverse_t, "susceptibility": suscept_t}}
+        "thresholds": {"margin": thresholds, "specificity": spec_thresholds, "reverse_capture": reverse_t,
+                       "susceptibility": suscept_t}}
     if found is not None:
         result.pictures = _pictures(model, scenes, found, seed)
         if reverse is not None:
