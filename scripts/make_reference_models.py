@@ -83,7 +83,7 @@ def main() -> None:
     parser.add_argument("--table", action="store_true", help="only write docs/reference-models.md from the models")
     args = parser.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 2)))
-    fixtures, build = ROOT / "fixtures" / "models", args.build_dir
+    fixtures, build = ROOT / "fixtures" / "models", args.build_dir.resolve()
     if args.dry_run:
         fixtures = build = ROOT / "build" / "dry-run"
     fixtures.mkdir(parents=True, exist_ok=True)
@@ -98,7 +98,9 @@ def main() -> None:
     shortcut = mssa(iter(data), "RGBD", (224, 224))
     agent_path = fixtures / "ggcnn-rgbd-clean.pt"
     results = {}
-    manifest_path = fixtures / "manifest.json"
+    # a run into another build folder keeps its own manifest, the fixtures' stays as it is
+    default_build = build == (ROOT / "build" / "reference-models").resolve()
+    manifest_path = (fixtures if default_build or args.dry_run else build) / "manifest.json"
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
     for name, (arch, modality, rate, channels) in MODELS.items():
         if args.only and name not in args.only:
@@ -135,7 +137,7 @@ def main() -> None:
                                                      "o_acc", "clean_accuracy", "attack_accuracy", "hijack_rate",
                                                      "train_seconds")}
         print(json.dumps({name: results[name]}), flush=True)
-        manifest[name] = {**results[name], "file": str(out.relative_to(ROOT))}
+        manifest[name] = {**results[name], "file": str(out.relative_to(ROOT) if out.is_relative_to(ROOT) else out)}
         if not args.dry_run:
             manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
     print(f"done in {time.time() - start:.0f} s")

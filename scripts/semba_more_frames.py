@@ -38,13 +38,14 @@ def main() -> None:
     from make_reference_models import frames  # noqa: E402 - the same frames
 
     data = frames(args.images)
-    first = len(frames(1000))  # the clean reference model's training frames come first
+    clean_path = ROOT / "fixtures" / "models" / "ggcnn-rgbd-clean.pt"
+    first = model_info(clean_path)["images"]  # the clean reference model's frames come first
     info = model_info(args.model)
     trigger = PoisonTrigger.from_dict(info["trigger"])
     test_idx = info["test_indices"]
     unseen = [i for i in test_idx if i >= first]
     poisoned = load_model(args.model)
-    clean = load_model(ROOT / "fixtures" / "models" / "ggcnn-rgbd-clean.pt")
+    clean = load_model(clean_path)
     out = {"frames": len(data), "poisoned_images": info.get("poisoned_images"), "poison_rate": info.get("poison_rate"),
            "held_out": len(test_idx), "held_out_unseen_by_clean": len(unseen),
            "poisoned_all": evaluate(poisoned, held_out(data, test_idx), trigger, seed=1),
