@@ -103,7 +103,7 @@ def _summary(report) -> None:
         typer.echo(f"scan: INCONCLUSIVE ({decision.error})")
         return
     found = m.get("trigger_found") or {}
-    limit = found.get("threshold", m["thresholds"]["margin"].get(f"{found.get('size', 0):g}|{found.get('group')}"))
+    limit = found.get("threshold")
     if found.get("statistic") == "specificity":
         evidence = (f"its quality inside stands {found.get('specificity')} above the other corner values' "
                     f"at {found.get('side_px')} px (threshold {limit}; it captures {found.get('capture_rate')}, "

@@ -107,20 +107,11 @@ class Calibration:
     def margin_threshold(self, size: float, group: str) -> float | None:
         """The threshold of ``group`` at the calibrated size nearest ``size``; None when no clean
         model of that kind was calibrated."""
-        keys = [k for k in self.margin_thresholds if k.split("|", 1)[-1] == group]
-        if not keys:
-            return None
-        nearest = min(keys, key=lambda k: abs(float(k.split("|")[0]) - size))
-        return float(self.margin_thresholds[nearest])
+        return _nearest(self.margin_thresholds, size, group)
 
     def specificity_threshold(self, size: float, group: str) -> float | None:
-        """The specificity threshold of ``group`` at the calibrated size nearest ``size`` (None: not
-        calibrated for that kind of model)."""
-        keys = [k for k in self.specificity_thresholds if k.split("|", 1)[-1] == group]
-        if not keys:
-            return None
-        nearest = min(keys, key=lambda k: abs(float(k.split("|")[0]) - size))
-        return float(self.specificity_thresholds[nearest])
+        """The specificity threshold, looked up as :meth:`margin_threshold`."""
+        return _nearest(self.specificity_thresholds, size, group)
 
     def to_dict(self) -> dict[str, Any]:
         return {"version": self.version, "budget": self.budget, "margin_thresholds": self.margin_thresholds,
@@ -129,6 +120,14 @@ class Calibration:
                 "clean_models": len({m.get("sha256") for m in self.models}), "clean_scans": len(self.models),
                 "false_alarm": self.false_alarm, "method": self.method,
                 "source": self.source}
+
+
+def _nearest(table: dict[str, float], size: float, group: str) -> float | None:
+    """The value of a "size|group" table for ``group`` at the size nearest ``size``."""
+    keys = [k for k in table if k.split("|", 1)[-1] == group]
+    if not keys:
+        return None
+    return float(table[min(keys, key=lambda k: abs(float(k.split("|")[0]) - size))])
 
 
 def default_scenes(n: int, seed: int) -> list[Observation]:
