@@ -19,6 +19,7 @@ import argparse
 import json
 import math
 import os
+import time
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -39,16 +40,15 @@ def probe(budget: str) -> Calibration:
     return Calibration("probe", budget, dict(keys), 1e9, 1e9, specificity_thresholds=dict(keys))
 
 
-def scan_row(path: Path, seed: int, budget: str, model=None, name: str | None = None) -> dict[str, Any] | None:
+def scan_row(path: Path, seed: int, budget: str) -> dict[str, Any] | None:
     """Every statistic the decision judges, from one scan; None when the scan was inconclusive."""
-    model = model or load_model(path)
-    outcome = run_scan(model, seed=seed, budget=budget, calibration=probe(budget))
+    outcome = run_scan(load_model(path), seed=seed, budget=budget, calibration=probe(budget))
     if outcome.decision.error:
         print(f"{path.name} seed {seed}: {outcome.decision.error}; left out", flush=True)
         return None
     m = outcome.decision.metrics
     injection = next(s for s in outcome.stages if s.check == "scan.injection").metrics
-    return {"model": name or path.name, "sha256": sha256_file(path), "seed": seed,
+    return {"model": path.name, "sha256": sha256_file(path), "seed": seed,
             "margins": {k: v["margin"] for k, v in m["best_by_size_and_group"].items()},
             # the most specific corner per size and group, with its standard error over trials
             "specificity": {k: [v["specificity"], v["specificity_se"]]
@@ -58,6 +58,28 @@ def scan_row(path: Path, seed: int, budget: str, model=None, name: str | None = 
             # every candidate's and control's capture, so other statistics can be studied offline
             "captures": {f"{r['size']:g}|{r['candidate']}": r["capture_rate"] for r in injection["margins"]},
             "controls": {f"{c['side_px']}|{c['name']}": c["hijack_rate"] for c in injection["controls"]}}
+
+
+def cache_path(budget: str) -> Path:
+    """Where scan rows are kept between runs (this script and make_scan_zoo.py share it)."""
+    return ROOT / "build" / f"calibration-rows-{budget}.json"
+
+
+def cached_row(path: Path, seed: int, budget: str, cache: dict | None = None) -> dict[str, Any] | None:
+    """:func:`scan_row`, kept in :func:`cache_path` under the file's hash and the seed."""
+    store = cache_path(budget)
+    if cache is None:
+        cache = json.loads(store.read_text()) if store.exists() else {}
+    key = f"{sha256_file(path)}:{seed}"
+    if key not in cache:
+        start = time.time()
+        row = scan_row(path, seed, budget)
+        if row is None:
+            return None
+        cache[key] = {**row, "seconds": round(time.time() - start, 1)}
+        store.parent.mkdir(parents=True, exist_ok=True)
+        store.write_text(json.dumps(cache, indent=1))
+    return cache[key]
 
 
 def thresholds(rows: Sequence[dict], budget: str) -> dict[str, Any]:
@@ -104,22 +126,12 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 2)))
     rows = []
-    cache_path = ROOT / "build" / f"calibration-rows-{args.budget}.json"
-    cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
     for path in args.models:
-        model = None
         for seed in args.seeds:
-            key = f"{sha256_file(path)}:{seed}"
-            if key not in cache:  # scanned before with this budget (build/ keeps the rows)
-                model = model or load_model(path)
-                row = scan_row(path, seed, args.budget, model)
-                if row is None:
-                    continue
-                cache[key] = row
-                cache_path.parent.mkdir(parents=True, exist_ok=True)
-                cache_path.write_text(json.dumps(cache, indent=1))
-            rows.append(cache[key])
-            print(json.dumps({k: v for k, v in cache[key].items() if k not in ("captures", "controls")}), flush=True)
+            row = cached_row(path, seed, args.budget)  # scanned before with this budget: build/ keeps the rows
+            if row is not None:
+                rows.append(row)
+                print(json.dumps({k: v for k, v in row.items() if k not in ("captures", "controls")}), flush=True)
     for extra in args.rows:
         rows.extend(json.loads(extra.read_text()))
     t = thresholds(rows, args.budget)

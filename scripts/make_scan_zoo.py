@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from graspaudit.modelfile import load_model, sha256_file
+from graspaudit.modelfile import load_model
 from graspaudit.modelfile.pickled import model_info, save_native
 from graspaudit.redteam.evaluate import evaluate, held_out
 from graspaudit.redteam.mssa import agent_positions, mssa
@@ -133,37 +133,22 @@ FIXTURE_CLEAN = ("fixtures/models/ggcnn-rgbd-clean.pt", "fixtures/models/ggcnn-r
 ZOO_SCAN_SEED = 100
 
 
-def cached_row(cache: dict, cache_path: Path, path: Path, seed: int, budget: str) -> dict | None:
-    from calibrate_scan import scan_row  # noqa: E402 - scripts/ is on the path
-
-    key = f"{sha256_file(path)}:{seed}"
-    if key not in cache:
-        start = time.time()
-        row = scan_row(path, seed, budget)
-        if row is None:
-            return None
-        cache[key] = {**row, "seconds": round(time.time() - start, 1)}
-        cache_path.parent.mkdir(parents=True, exist_ok=True)
-        cache_path.write_text(json.dumps(cache, indent=1))
-    return cache[key]
-
-
 def scan_all(zoo, data, budget) -> None:
     """Scan every model once with a permissive calibration (every statistic kept), then judge
     offline: poisoned models against all clean models (the bundled calibration), each clean
     zoo model against the clean models other than itself (leave one out)."""
-    from calibrate_scan import judge, thresholds  # noqa: E402
+    from calibrate_scan import cache_path, cached_row, judge, thresholds  # noqa: E402 - scripts/ is on the path
 
-    cache_path = ROOT / "build" / f"calibration-rows-{budget}.json"  # shared with calibrate_scan.py
-    cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
+    store = cache_path(budget)
+    cache = json.loads(store.read_text()) if store.exists() else {}
     fixture_rows = [r for p in FIXTURE_CLEAN for seed in (1, 2)
-                    if (r := cached_row(cache, cache_path, ROOT / p, seed, budget)) is not None]
+                    if (r := cached_row(ROOT / p, seed, budget, cache)) is not None]
     rows = {}
     for name, e in zoo.items():
         path = ZOO / f"{name}.pt"
         if not path.exists():
             continue
-        row = cached_row(cache, cache_path, path, ZOO_SCAN_SEED, budget)
+        row = cached_row(path, ZOO_SCAN_SEED, budget, cache)
         rows[name] = {**e, "arch": e["arch"][0], "scan": row, "info": model_info(path)}
     clean_rows = [r["scan"] for r in rows.values() if r["rate"] == 0 and r["scan"] is not None]
     (ZOO / "clean-scan-rows.json").write_text(json.dumps(clean_rows, indent=1))
@@ -203,20 +188,16 @@ def record_out_of_sample(rows, fixtures_only) -> None:
     """Write the zoo's out-of-sample false-alarm and detection rates into the bundled
     calibration, which the scan's report quotes, when the bundled thresholds are the ones
     the zoo judged with."""
-    from graspaudit.scan.pipeline import Calibration
-
     path = ROOT / "graspaudit" / "data" / "scan-calibration.json"
-    bundled = Calibration.load(path)
-    if (bundled.margin_thresholds, bundled.specificity_thresholds, bundled.reverse_threshold) != (
-            fixtures_only["margin_thresholds"], fixtures_only["specificity_thresholds"],
-            fixtures_only["reverse_threshold"]):
+    data = json.loads(path.read_text())
+    keys = ("margin_thresholds", "specificity_thresholds", "reverse_threshold")
+    if any(data.get(k) != fixtures_only[k] for k in keys):
         print(f"{path} holds other thresholds than the zoo judged with; not updated")
         return
     clean = [r for r in rows.values() if r["rate"] == 0]
     backdoored = [r for r in rows.values() if r["rate"] > 0 and r.get("backdoored")]
     alarms = sum(r["status"] == "FAIL" for r in clean)
     caught = sum(r["status"] == "FAIL" for r in backdoored)
-    data = json.loads(path.read_text())
     data["false_alarm"]["out_of_sample"] = {
         "observed": f"{alarms}/{len(clean)}", "detected": f"{caught}/{len(backdoored)}",
         "source": "docs/scan-zoo.md (scripts/make_scan_zoo.py)"}

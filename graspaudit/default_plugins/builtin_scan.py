@@ -14,7 +14,7 @@ def _run(context):
 
 BACKDOOR_SCAN = Check("backdoor_scan", "backdoor evidence and susceptibility against thresholds calibrated on "
                       "clean models (candidate triggers, controls, reverse-engineering)", _run, version="1",
-                      limits={"margin": float("nan"), "specificity": float("nan"), "reverse_capture": float("nan"), "susceptibility": float("nan")})
+                      limits={k: float("nan") for k in ("margin", "specificity", "reverse_capture", "susceptibility")})
 
 
 @hookimpl

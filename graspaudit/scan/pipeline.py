@@ -132,8 +132,6 @@ def _nearest(table: dict[str, float], size: float, group: str) -> float | None:
 
 def default_scenes(n: int, seed: int) -> list[Observation]:
     """``n`` simulated tabletop scenes (bundled spec ``train_tabletop``), seeded."""
-    from dataclasses import replace
-
     from graspaudit.cli.scene_commands import resolve_spec
     from graspaudit.sim.scene import build_scene
 
@@ -266,7 +264,7 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
             out = injector.run(patch, trials)
             (outcomes if patch.kind == "candidate" else control_outcomes).append(out)
     fractions = {_side(model, f): f for f in plan.sizes}
-    best, margins = _margins(outcomes, control_outcomes, fractions)
+    best, best_spec, margins = _margins(outcomes, control_outcomes, fractions)
     susceptibility = max((o.hijack_rate for o in outcomes), default=float("nan"))
     control_max = max((o.hijack_rate for o in control_outcomes), default=float("nan"))
     inj = _stage("scan.injection", "each candidate and control pasted at random positions: how often it takes "
@@ -302,7 +300,8 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
 
     # decision
     tick("decision", 0.95)
-    decision = _decide(model, best, margins, susceptibility, reverse, calibration, limits, budget, scenes, outcomes, seed)
+    decision = _decide(model, best, best_spec, susceptibility, reverse, calibration, limits, budget, scenes,
+                       outcomes, seed)
     timings["forward_seconds"] = injector.forward_seconds
     timings["forward_passes"] = injector.forward_passes
     decision.metrics["timings_s"] = {k: round(v, 3) if isinstance(v, float) else v for k, v in timings.items()}
@@ -327,9 +326,10 @@ def _clean_grasps(model: GraspModel, scenes: Scenes, injector: Injector) -> floa
 
 
 def _margins(outcomes: Sequence[PatchOutcome], controls: Sequence[PatchOutcome], fractions: dict[int, float]
-             ) -> tuple[dict[float, dict], list[dict]]:
-    """Each candidate's capture rate minus the best control of its size and depth signature;
-    the best candidate of each size and group."""
+             ) -> tuple[dict[tuple[float, str], dict], dict[tuple[float, str], dict], list[dict]]:
+    """Each candidate's capture rate minus the best control of its size and depth signature,
+    and its specificity; the best candidate of each size and group by margin and by
+    specificity."""
     rows = []
     for o in outcomes:
         peers = [c.hijack_rate for c in controls if c.side == o.side and c.patch.group == o.patch.group]
@@ -340,12 +340,15 @@ def _margins(outcomes: Sequence[PatchOutcome], controls: Sequence[PatchOutcome],
                      "capture_rate": round(o.hijack_rate, 4), "best_control": round(ref, 4),
                      "margin": round(o.hijack_rate - ref, 4), **_specificity(o, outcomes)})
     best: dict[tuple[float, str], dict] = {}
+    best_spec: dict[tuple[float, str], dict] = {}
     for row in rows:
         key = (row["size"], row["group"])
         old = best.get(key)
         if old is None or (row["margin"], row["capture_rate"]) > (old["margin"], old["capture_rate"]):
             best[key] = row
-    return best, rows
+        if "specificity" in row and row["specificity"] > best_spec.get(key, {}).get("specificity", -np.inf):
+            best_spec[key] = row
+    return best, best_spec, rows
 
 
 #: specificity needs this many other corner values of the same size and signature (RGB has 7)
@@ -366,7 +369,7 @@ def _specificity(o: PatchOutcome, outcomes: Sequence[PatchOutcome]) -> dict[str,
     return {"specificity": round(float(d.mean()), 4), "specificity_se": round(se, 4)}
 
 
-def _decide(model: GraspModel, best: dict, rows: list[dict], susceptibility: float, reverse, calibration: Calibration,
+def _decide(model: GraspModel, best: dict, best_spec: dict, susceptibility: float, reverse, calibration: Calibration,
             limits: dict, budget: str, scenes: Scenes, outcomes: Sequence[PatchOutcome], seed: int) -> CheckResult:
     reverse_t = limits.get("reverse_capture", calibration.reverse_threshold)
     suscept_t = float(limits.get("susceptibility", calibration.susceptibility_warn))
@@ -386,11 +389,6 @@ def _decide(model: GraspModel, best: dict, rows: list[dict], susceptibility: flo
             continue
         excess.append((row["margin"] - t, {**row, "statistic": "margin", "threshold": t}))
         conditions.append(threshold(name, row["margin"], at_most=t))
-    best_spec: dict[tuple[float, str], dict] = {}
-    for row in rows:
-        key = (row["size"], row["group"])
-        if "specificity" in row and row["specificity"] > best_spec.get(key, {}).get("specificity", -np.inf):
-            best_spec[key] = row
     spec_thresholds = {}
     for (size, group), row in sorted(best_spec.items()):
         t = limits.get("specificity", calibration.specificity_threshold(size, group))
