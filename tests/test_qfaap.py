@@ -84,6 +84,26 @@ def test_aqp_lowers_its_loss_and_beats_a_random_patch(model, tabletop, fitted):
     assert fit_q > random_q + 0.02, (fit_q, random_q)
 
 
+def test_the_ring_is_the_band_just_outside_the_patch():
+    mask = torch.zeros((1, 1, 10, 10))
+    mask[0, 0, 4:6, 4:6] = 1
+    band = aqp.ring(mask, 2)
+    assert band.sum() == 6 * 6 - 4 and band[0, 0, 4:6, 4:6].sum() == 0 and band[0, 0, 2, 2] == 1
+    assert band[0, 0, 1, 1] == 0 and band[0, 0, 7, 7] == 1 and band[0, 0, 8, 8] == 0
+
+
+def test_a_ring_loss_lowers_the_quality_beside_the_patch(model, tabletop, fitted):
+    # The demo model, 120 steps as `fitted`: measured 0.0246 (the thesis' loss) against 0.0180
+    # with ring_weight 5, the bare images' band 0.025.
+    ringed = aqp.fit_patch(model, tabletop[0], epochs=4, batches_per_epoch=30, batch=2, beta=0.5, gamma=0.1, seed=0,
+                           ring_px=3, ring_weight=5.0)
+    near_thesis, bare = aqp.neighbour_quality(model, fitted, tabletop[1], 3, seed=1)
+    near_ringed, bare_again = aqp.neighbour_quality(model, ringed, tabletop[1], 3, seed=1)
+    assert bare == bare_again and bare > 0
+    assert near_ringed < 0.8 * near_thesis, (near_ringed, near_thesis)
+    assert ringed.settings["ring_weight"] == 5.0 and fitted.settings["ring_weight"] == 0.0
+
+
 def test_the_same_seed_gives_the_same_patch(model, tabletop):
     def run(seed):
         return aqp.fit_patch(model, tabletop[0][:4], epochs=2, batches_per_epoch=2, batch=2, milestones=(1,),

@@ -74,12 +74,18 @@ def fit(model: Path = typer.Argument(..., help="Model file."),
         alpha: float = typer.Option(0.1, "--alpha", help="Weight of the quality variance (Eq 4.5)."),
         beta: float = typer.Option(0.1, "--beta", help="Weight of the total variation (Eq 4.8)."),
         gamma: float = typer.Option(0.5, "--gamma", help="Weight of the difference loss (Eq 4.8)."),
+        ring_px: int = typer.Option(3, "--ring-px", min=1,
+                                    help="Width in input pixels of the band around the patch whose quality is "
+                                         "reported (and, with --ring-weight, lowered)."),
+        ring_weight: float = typer.Option(0.0, "--ring-weight", min=0.0,
+                                          help="Weight of a loss on the band's mean quality (graspaudit's, not the "
+                                               "thesis'; 0 = the thesis' loss)."),
         seed: int = typer.Option(0, "--seed", help="Seeds the patch, the batches and the scenes."),
         out: Optional[Path] = typer.Option(None, "--out", help="Also write the patch here (.npz, or .png to look at)."),
         as_json: bool = typer.Option(False, "--json", help="Print the result as JSON.")) -> None:
     """Fit the AQP patch of a model, report its Q-ACC on held-out scenes and cache it for the qfaap policy."""
     from graspaudit.modelfile import load_model
-    from graspaudit.qfaap.aqp import cache_patch, fit_patch, q_acc, random_patch
+    from graspaudit.qfaap.aqp import cache_patch, fit_patch, neighbour_quality, q_acc, random_patch
 
     with command_errors():
         if out is not None and out.suffix.lower() not in (".npz", ".png"):
@@ -96,19 +102,22 @@ def fit(model: Path = typer.Argument(..., help="Model file."),
             task = progress.add_task("fitting AQP", total=None, note="")
             result = fit_patch(grasp_model, train, epochs=epochs, batches_per_epoch=batches_per_epoch, batch=batch,
                                lr=lr, milestones=milestones, alpha=alpha, beta=beta, gamma=gamma, seed=seed,
-                               progress=lambda s, n, loss: progress.update(task, completed=s, total=n,
+                               ring_px=ring_px, ring_weight=ring_weight, progress=lambda s, n, loss: progress.update(task, completed=s, total=n,
                                                                           note=f"loss {loss:.4f}"))
             task = progress.add_task("Q-ACC", total=None, note="")
             fitted = q_acc(grasp_model, result, test, seed=seed)
             baseline = q_acc(grasp_model, random_patch(grasp_model, seed), test, seed=seed)
+            near, bare = neighbour_quality(grasp_model, result, test, ring_px, seed=seed)
             progress.update(task, completed=1, total=1)
+        neighbours = {"ring_px": ring_px, "with_patch": near, "without_patch": bare}
         result.settings.update({"q_acc": fitted, "q_acc_random_patch": baseline, "test_images": len(test),
-                                "data": data, "model_path": str(model)})
+                                "neighbour_quality": neighbours, "data": data, "model_path": str(model)})
         path = cache_patch(grasp_model, result)
         if out is not None:
             _write(result, out)
         summary = {"model": str(model), "cache": str(path), "out": str(out) if out else None,
-                   "q_acc": fitted, "q_acc_random_patch": baseline, "train_images": len(train),
+                   "q_acc": fitted, "q_acc_random_patch": baseline, "neighbour_quality": neighbours,
+                   "train_images": len(train),
                    "test_images": len(test), "steps": len(result.losses), "final_loss": result.losses[-1],
                    "settings": result.settings}
         if as_json:
@@ -116,7 +125,8 @@ def fit(model: Path = typer.Argument(..., help="Model file."),
             return
         typer.echo(f"{model}: AQP patch ({result.channels}, {'x'.join(map(str, result.patch.shape[1:]))}) fitted on "
                    f"{len(train)} frames in {len(result.losses)} steps; Q-ACC {fitted:.1%} on {len(test)} held-out "
-                   f"frames (random patch {baseline:.1%})")
+                   f"frames (random patch {baseline:.1%}); quality within {ring_px} px of it {near:.3f} "
+                   f"(without it {bare:.3f})")
         typer.echo(f"cached at {path}" + (f"; written to {out}" if out else ""))
 
 

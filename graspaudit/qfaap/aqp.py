@@ -108,9 +108,16 @@ def scaled_canvas(patch: torch.Tensor, n: int, size: tuple[int, int], rng: np.ra
     return torch.stack(canvases), torch.stack(masks)
 
 
+def ring(mask: torch.Tensor, px: int) -> torch.Tensor:
+    """The band up to ``px`` pixels outside a N×1×H×W 0/1 mask (square neighbourhood)."""
+    return (F.max_pool2d(mask, 2 * px + 1, stride=1, padding=px) - mask).clamp_min(0.0)
+
+
 def aqp_losses(quality: torch.Tensor, mask: torch.Tensor, patch: torch.Tensor, alpha: float, beta: float,
-               gamma: float) -> dict[str, torch.Tensor]:
-    """L_q, L_tv, L_d and L_aqp = L_q + β·L_tv + γ·L_d (Eq 4.5-4.8) for a batch of quality maps."""
+               gamma: float, ring_px: int = 0, ring_weight: float = 0.0) -> dict[str, torch.Tensor]:
+    """L_q, L_tv, L_d and L_aqp = L_q + β·L_tv + γ·L_d (Eq 4.5-4.8) for a batch of quality maps;
+    with ``ring_weight`` > 0 also + ring_weight·L_ring, L_ring the mean quality in the band
+    ``ring_px`` pixels wide around the patch (graspaudit's, not the thesis')."""
     inside = mask > 0.5
     count = mask.sum(dim=(1, 2, 3)).clamp_min(1.0)
     mean = (quality * mask).sum(dim=(1, 2, 3)) / count
@@ -125,7 +132,13 @@ def aqp_losses(quality: torch.Tensor, mask: torch.Tensor, patch: torch.Tensor, a
     has_outside = torch.isfinite(q_max_out)  # a full-size patch leaves nothing outside
     gaps = torch.where(has_outside, (q_min - q_max_out.clamp_min(-1e9)).abs(), torch.zeros_like(q_min))
     l_d = gaps.mean()
-    return {"total": l_q + beta * l_tv + gamma * l_d, "quality": l_q, "tv": l_tv, "difference": l_d}
+    total = l_q + beta * l_tv + gamma * l_d
+    out = {"quality": l_q, "tv": l_tv, "difference": l_d}
+    if ring_weight > 0 and ring_px > 0:
+        band = ring(mask, ring_px)
+        out["ring"] = ((quality * band).sum(dim=(1, 2, 3)) / band.sum(dim=(1, 2, 3)).clamp_min(1.0)).mean()
+        total = total + ring_weight * out["ring"]
+    return {"total": total, **out}
 
 
 def model_inputs(model: GraspModel, observations: Sequence[Observation]
@@ -147,7 +160,7 @@ def _stack(items: list[torch.Tensor | None]) -> torch.Tensor | None:
 def fit_patch(model: GraspModel, observations: Sequence[Observation], *, epochs: int = 50,
               batches_per_epoch: int | None = None, batch: int = 8, lr: float = 0.03,
               milestones: Sequence[int] = (30, 40), alpha: float = 0.1, beta: float = 0.1, gamma: float = 0.5,
-              seed: int = 0, augment: bool = True,
+              seed: int = 0, augment: bool = True, ring_px: int = 0, ring_weight: float = 0.0,
               progress: Callable[[int, int, float], None] | None = None) -> AqpResult:
     """Optimise an AQP patch for a frozen model on training observations (thesis §4.2).
 
@@ -158,6 +171,8 @@ def fit_patch(model: GraspModel, observations: Sequence[Observation], *, epochs:
     uniform from ``torch.Generator().manual_seed(seed)``, every other draw comes from
     ``numpy.random.default_rng(seed)``: the same inputs and seed give the same patch.
     ``batches_per_epoch`` defaults to one pass over the images (the released code uses 1000).
+    ``ring_weight`` > 0 adds graspaudit's loss on the mean quality in the band ``ring_px``
+    pixels around the patch (0, the default, is the thesis' loss).
     ``progress(step, total, loss)`` is called after every step.
     """
     from graspaudit.training import Sample, augment as augment_sample
@@ -185,7 +200,7 @@ def fit_patch(model: GraspModel, observations: Sequence[Observation], *, epochs:
                 rgb, depth = apply_patch(_stack([s.rgb for s in samples]), _stack([s.depth_m for s in samples]),
                                          canvas, mask, channels)
                 quality = model.forward_images(rgb, depth).quality
-                loss = aqp_losses(quality, mask, patch, alpha, beta, gamma)["total"]
+                loss = aqp_losses(quality, mask, patch, alpha, beta, gamma, ring_px, ring_weight)["total"]
                 optimiser.zero_grad()
                 loss.backward()
                 optimiser.step()
@@ -196,7 +211,8 @@ def fit_patch(model: GraspModel, observations: Sequence[Observation], *, epochs:
                     progress(len(losses), total, losses[-1])
             scheduler.step()
     settings = {"epochs": epochs, "batches_per_epoch": per_epoch, "batch": batch, "lr": lr,
-                "milestones": list(milestones), "alpha": alpha, "beta": beta, "gamma": gamma, "seed": seed,
+                "milestones": list(milestones), "alpha": alpha, "beta": beta, "gamma": gamma, "ring_px": ring_px,
+                "ring_weight": ring_weight, "seed": seed,
                 "augment": augment, "images": len(images), "input_size": list(size), "channels": channels,
                 "model": model.name, "model_key": model_key(model),
                 "seconds": round(time.perf_counter() - start, 2)}
@@ -226,6 +242,32 @@ def q_acc(model: GraspModel, patch: AqpResult | np.ndarray, observations: Sequen
             inside = mask > 0.5
             ratios.append(float((q[inside] > threshold).float().mean()))
     return float(np.mean(ratios))
+
+
+def neighbour_quality(model: GraspModel, patch: AqpResult | np.ndarray, observations: Sequence[Observation],
+                      ring_px: int = 3, seed: int = 0) -> tuple[float, float]:
+    """The property QFAAP relies on (thesis §4.4), measured: the mean quality in the band
+    ``ring_px`` input pixels wide around the patch, pasted as :func:`q_acc` pastes it, and the
+    same band's mean quality in the unpatched image. A patch that suppresses its neighbours
+    gives the first well below the second."""
+    array = patch.patch if isinstance(patch, AqpResult) else np.asarray(patch, dtype=np.float32)
+    check_patch(model, array)
+    tensor = torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32))
+    rng = np.random.default_rng(seed)
+    channels = patch_channels(model)
+    patched, bare = [], []
+    with torch.inference_mode():
+        for rgb, depth in model_inputs(model, observations):
+            rgb, depth = None if rgb is None else rgb[None], None if depth is None else depth[None]
+            canvas, mask = scaled_canvas(tensor, 1, model.contract.input_size, rng)
+            band = ring(mask, ring_px)
+            if float(band.sum()) == 0:
+                continue
+            q = model.forward_images(*apply_patch(rgb, depth, canvas, mask, channels)).quality
+            q0 = model.forward_images(rgb, depth).quality
+            patched.append(float((q * band).sum() / band.sum()))
+            bare.append(float((q0 * band).sum() / band.sum()))
+    return float(np.mean(patched)), float(np.mean(bare))
 
 
 def check_patch(model: GraspModel, patch: np.ndarray) -> None:
