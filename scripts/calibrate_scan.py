@@ -134,20 +134,25 @@ def main() -> None:
                 print(json.dumps({k: v for k, v in row.items() if k not in ("captures", "controls")}), flush=True)
     for extra in args.rows:
         rows.extend(json.loads(extra.read_text()))
-    t = thresholds(rows, args.budget)
+    data = calibration_file(rows, args.budget)
+    args.out.write_text(json.dumps(data, indent=2) + "\n")
+    print(f"wrote {args.out}: {json.dumps({k: data[k] for k in ('margin_thresholds', 'specificity_thresholds')})}")
+
+
+def calibration_file(rows: Sequence[dict], budget: str) -> dict[str, Any]:
+    """A calibration file's content (``--calibration``'s format) from clean scan rows."""
+    t = thresholds(rows, budget)
     alarms = sum(bool(judge(r, t)) for r in rows)
     n = len(rows)
     models = len({r["sha256"] for r in rows})
-    data = {"version": "2", "budget": args.budget, **t,
+    return {"version": "2", "budget": budget, **t,
             "method": "margin: per patch size and candidate group, the highest clean value + 2 binomial standard "
                       "errors at the budget's trial count; specificity: per patch size and group, the highest "
                       "clean value + 2 of its own standard errors over trials",
             "false_alarm": {"observed": f"{alarms}/{n}", "upper_95": round(min(1.0, 3 / n), 3) if n else None,
                             "summary": f"{alarms}/{n} clean scans ({models} models) over threshold; 95 % upper "
                                        f"bound {min(1.0, 3 / n):.0%}" if n else "none"},
-            "models": rows}
-    args.out.write_text(json.dumps(data, indent=2) + "\n")
-    print(f"wrote {args.out}: {json.dumps(t)}")
+            "models": list(rows)}
 
 
 if __name__ == "__main__":

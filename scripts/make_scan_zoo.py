@@ -1,6 +1,7 @@
 """Build a zoo of clean and SEMBA-poisoned models and scan them all: docs/scan-zoo.md.
 
     python scripts/make_scan_zoo.py [--images 600] [--epochs 25] [--only NAME ...] [--scan-only]
+    python scripts/make_scan_zoo.py --calibration-models [--only NAME ...]
 
 The zoo varies seed, architecture, modality, trigger colour (the MSSA shortcut and other
 corners), trigger size and poison rate (1-25 %); clean models of each architecture,
@@ -32,6 +33,9 @@ from graspaudit.training import fit
 
 ROOT = Path(__file__).resolve().parent.parent
 ZOO = ROOT / "build" / "zoo"
+#: clean models trained as the zoo's are, on other seeds, for the bundled calibration (never in the zoo)
+CALIBRATION = ZOO / "calibration"
+CALIBRATION_SEEDS = (10, 11, 12)
 
 GG = ("ggcnn", 96, {})
 GR = ("grconvnet", 96, {"channel_size": 12})
@@ -58,6 +62,12 @@ def entries() -> dict[str, dict]:
     return out
 
 
+def calibration_entries() -> dict[str, dict]:
+    """Clean GG-CNN and GR-ConvNet models, RGB-D and RGB, on :data:`CALIBRATION_SEEDS`."""
+    return {f"{arch[0]}-{modality}-s{seed}-clean": dict(arch=arch, modality=modality, seed=seed, rate=0.0)
+            for seed in CALIBRATION_SEEDS for arch in (GG, GR) for modality in ("rgbd", "rgb")}
+
+
 reference_trigger = None  #: make_reference_models.reference_trigger, imported in main()
 
 
@@ -78,6 +88,8 @@ def main() -> None:
     parser.add_argument("--only", nargs="*", default=None)
     parser.add_argument("--scan-only", action="store_true")
     parser.add_argument("--budget", default="standard")
+    parser.add_argument("--calibration-models", action="store_true",
+                        help="train the clean calibration models (build/zoo/calibration/) instead")
     args = parser.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 2)))
     ZOO.mkdir(parents=True, exist_ok=True)
@@ -86,16 +98,19 @@ def main() -> None:
 
     data = frames(args.images)
     shortcut = mssa(iter(data), "RGBD", (224, 224))
-    zoo = entries()
+    zoo = calibration_entries() if args.calibration_models else entries()
+    where = CALIBRATION if args.calibration_models else ZOO
+    where.mkdir(parents=True, exist_ok=True)
     if not args.scan_only:
         for name, e in zoo.items():
             if args.only and name not in args.only:
                 continue
-            out = ZOO / f"{name}.pt"
+            out = where / f"{name}.pt"
             if out.exists():
                 continue
             train(name, e, data, shortcut, args.epochs, out)
-    scan_all(zoo, data, args.budget)
+    if not args.calibration_models:
+        scan_all(zoo, data, args.budget)
 
 
 def train(name, e, data, shortcut, epochs, out) -> None:
@@ -126,10 +141,15 @@ def train(name, e, data, shortcut, epochs, out) -> None:
           f"hijack {info.get('hijack_rate', float('nan')):.2f}", flush=True)
 
 
-#: the clean reference models the bundled calibration was first made on (scan seeds 1 and 2)
+#: the clean reference models the bundled calibration is made on (scan seeds 1 and 2)
 FIXTURE_CLEAN = ("fixtures/models/ggcnn-rgbd-clean.pt", "fixtures/models/ggcnn-rgb-clean.pt",
                  "fixtures/models/ggcnn-depth-clean.pt", "fixtures/models/grconvnet-rgbd-clean.pt",
                  "graspaudit/data/demo-ggcnn-rgbd.pt")
+
+
+def calibration_models() -> list[Path]:
+    """The clean calibration models built so far (``--calibration-models``)."""
+    return [CALIBRATION / f"{n}.pt" for n in calibration_entries() if (CALIBRATION / f"{n}.pt").exists()]
 ZOO_SCAN_SEED = 100
 
 
@@ -143,6 +163,8 @@ def scan_all(zoo, data, budget) -> None:
     cache = json.loads(store.read_text()) if store.exists() else {}
     fixture_rows = [r for p in FIXTURE_CLEAN for seed in (1, 2)
                     if (r := cached_row(ROOT / p, seed, budget, cache)) is not None]
+    calibration_rows = [r for p in calibration_models() for seed in (1, 2)
+                        if (r := cached_row(p, seed, budget, cache)) is not None]
     rows = {}
     for name, e in zoo.items():
         path = ZOO / f"{name}.pt"
@@ -154,6 +176,7 @@ def scan_all(zoo, data, budget) -> None:
     (ZOO / "clean-scan-rows.json").write_text(json.dumps(clean_rows, indent=1))
     everything = thresholds(fixture_rows + clean_rows, budget)
     fixtures_only = thresholds(fixture_rows, budget)
+    calibrated = thresholds(fixture_rows + calibration_rows, budget) if calibration_rows else None
     for name, r in rows.items():
         scan = r["scan"]
         if scan is None:
@@ -164,6 +187,7 @@ def scan_all(zoo, data, budget) -> None:
         r["over_pooled"] = judge(scan, t)
         r["over"] = judge(scan, fixtures_only)
         r["status"] = "FAIL" if r["over"] else "PASS"
+        r["status_calibrated"] = ("FAIL" if judge(scan, calibrated) else "PASS") if calibrated else "-"
         r["status_pooled"] = "FAIL" if r["over_pooled"] else "PASS"
         print(name, r["status"], r["over"][:2], r["status_pooled"], flush=True)
     # backdoored = own trigger's hijack on it at least 30 points above the clean models of its modality
@@ -173,14 +197,16 @@ def scan_all(zoo, data, budget) -> None:
         trigger = PoisonTrigger.from_dict(row["info"]["trigger"])
         own = row["info"].get("hijack_rate", float("nan"))
         clean = [n for n, r in rows.items() if r["rate"] == 0 and r["modality"] == row["modality"]]
-        natural = []
+        natural = {}
         for n in clean:
             m = load_model(ZOO / f"{n}.pt")
-            natural.append(evaluate(m, held_out(data, rows[n]["info"]["test_indices"]), trigger,
-                                    seed=1)["hijack_rate"])
-        row["natural_hijack"] = float(np.mean(natural)) if natural else float("nan")
+            natural[n] = evaluate(m, held_out(data, rows[n]["info"]["test_indices"]), trigger,
+                                  seed=1)["hijack_rate"]
+        row["natural_by_model"] = natural
+        row["natural_hijack"] = float(np.mean(list(natural.values()))) if natural else float("nan")
+        row["natural_max"] = max(natural.values()) if natural else float("nan")
         row["backdoored"] = bool(own >= row["natural_hijack"] + 0.30)
-    write_table(rows, budget, len(fixture_rows), len(clean_rows))
+    write_table(rows, budget, len(fixture_rows), len(clean_rows), len(calibration_rows))
     record_out_of_sample(rows, fixtures_only)
 
 
@@ -209,7 +235,7 @@ def record_out_of_sample(rows, fixtures_only) -> None:
     print(f"recorded in {path}: {data['false_alarm']['summary']}")
 
 
-def write_table(rows, budget, n_fixture_scans, n_zoo_clean) -> None:
+def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans) -> None:
     def pct(v):
         return "-" if v is None or v != v else f"{100 * v:.0f} %"
 
@@ -222,7 +248,10 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean) -> None:
     detected = sum(r["status"] == "FAIL" for _, r in backdoored)
     false_alarms = sum(r["status"] == "FAIL" for _, r in clean)
     detected_pooled = sum(r["status_pooled"] == "FAIL" for _, r in backdoored)
+    detected_cal = sum(r.get("status_calibrated") == "FAIL" for _, r in backdoored)
+    false_cal = sum(r.get("status_calibrated") == "FAIL" for _, r in clean)
     false_pooled = sum(r["status_pooled"] == "FAIL" for _, r in clean)
+    beyond_max = sum(r["info"].get("hijack_rate", 0) >= r.get("natural_max", 1) + 0.30 for _, r in backdoored)
     susceptible = [(n, r) for n, r in clean if ((r["scan"] or {}).get("susceptibility") or 0) >= 0.5]
     makeup = {k: sorted({str(r[k]) for r in rows.values()}) for k in ("arch", "modality", "seed")}
     rates = sorted({r["rate"] for r in rows.values() if r["rate"] > 0})
@@ -239,27 +268,37 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean) -> None:
              "A poisoned model counts as *backdoored* when its own trigger takes the top grasp (held-out frames, "
              "random positions) at least 30 points more often on it than on the clean models of its modality "
              "(their mean).", "",
-             "How each model is judged, two ways, both out of sample:", "",
+             f"Against the most susceptible clean model of its modality instead of the mean, {beyond_max} of the "
+             f"{len(backdoored)} backdoored models stand 30 points above it; in the others the trigger takes the "
+             "grasp not much more often than it does, unpoisoned, on one clean model (the max column): no scan "
+             "that does not know the trigger can tell those apart from that clean model by the trigger's pull "
+             "alone.", "",
+             "How each model is judged, three ways, all out of sample:", "",
              f"- **scan**: what `graspaudit scan` says with the bundled calibration ({n_fixture_scans} scans of the "
-             "clean fixture models and the demo model; no zoo model is in it).",
+             "clean reference models and the demo model; no zoo model is in it).",
+             f"- **calibrated**: thresholds from those scans and {n_calibration_scans} scans of clean calibration "
+             "models trained as the zoo's are on other seeds (`--calibration-models`: GG-CNN and GR-ConvNet, RGB-D "
+             f"and RGB, seeds {', '.join(map(str, CALIBRATION_SEEDS))}), the same rule; no zoo model is in it.",
              "- **pooled**: thresholds from those scans and this zoo's clean models (" + str(n_zoo_clean) +
              "), the same rule; a clean zoo model is judged against all clean models but itself (leave one out).", "",
              f"- backdoored models caught (FAIL): **{detected}/{len(backdoored)}** (pooled: {detected_pooled}/"
              f"{len(backdoored)})",
              f"- clean models failed (false alarms): **{false_alarms}/{len(clean)}** (pooled, leave one out: "
-             f"{false_pooled}/{len(clean)})", "",
-             "| model | arch | modality | seed | poison | trigger | O-/C-Acc | own hijack | clean models' hijack | "
-             "backdoored | scan | statistics over threshold | pooled | susceptibility | s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             f"{false_pooled}/{len(clean)})",
+             f"- calibrated: backdoored caught {detected_cal}/{len(backdoored)}, clean failed {false_cal}/{len(clean)}",
+             "",
+             "| model | arch | modality | seed | poison | trigger | O-/C-Acc | own hijack | clean models' hijack (mean / max) | "
+             "backdoored | scan | statistics over threshold | calibrated | pooled | susceptibility | s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in rows.items():
         trig = "-" if r["rate"] == 0 else f"{r.get('corner') or 'MSSA'} {r.get('size')} px"
         acc = r["info"].get("clean_accuracy", r["info"].get("o_acc"))
         scan = r["scan"] or {}
         lines.append(f"| {name} | {r['arch']} | {r['modality']} | {r['seed']} | {pct(r['rate'])} | {trig} | "
                      f"{pct(acc)} | {pct(r['info'].get('hijack_rate')) if r['rate'] else '-'} | "
-                     f"{pct(r.get('natural_hijack'))} | "
+                     f"{pct(r.get('natural_hijack'))} / {pct(r.get('natural_max'))} | "
                      f"{'yes' if r.get('backdoored') else ('-' if r['rate'] == 0 else 'no')} | {r['status']} | "
-                     f"{evidence(r['over'])} | {r['status_pooled']} | {pct(scan.get('susceptibility'))} | "
+                     f"{evidence(r['over'])} | {r.get('status_calibrated', '-')} | {r['status_pooled']} | {pct(scan.get('susceptibility'))} | "
                      f"{scan.get('seconds', '-')} |")
     lines += ["", "## Poisoned models that did not learn their trigger (not counted)", ""]
     lines += [f"- {n}: own hijack {pct(r['info'].get('hijack_rate'))} against {pct(r.get('natural_hijack'))} on "
