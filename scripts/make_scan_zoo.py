@@ -33,7 +33,7 @@ from graspaudit.training import fit
 
 ROOT = Path(__file__).resolve().parent.parent
 ZOO = ROOT / "build" / "zoo"
-#: clean models trained as the zoo's are, on other seeds, for the bundled calibration (never in the zoo)
+#: clean models trained as the zoo's are, on other seeds: a clean reference that shares no model with the zoo
 CALIBRATION = ZOO / "calibration"
 CALIBRATION_SEEDS = (10, 11, 12)
 
@@ -150,6 +150,8 @@ FIXTURE_CLEAN = ("fixtures/models/ggcnn-rgbd-clean.pt", "fixtures/models/ggcnn-r
 def calibration_models() -> list[Path]:
     """The clean calibration models built so far (``--calibration-models``)."""
     return [CALIBRATION / f"{n}.pt" for n in calibration_entries() if (CALIBRATION / f"{n}.pt").exists()]
+
+
 ZOO_SCAN_SEED = 100
 
 

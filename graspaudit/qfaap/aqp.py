@@ -219,24 +219,29 @@ def fit_patch(model: GraspModel, observations: Sequence[Observation], *, epochs:
     return AqpResult(patch.detach().numpy().astype(np.float32), channels, settings, losses)
 
 
+def _pasted(model: GraspModel, patch: AqpResult | np.ndarray, observations: Sequence[Observation], seed: int):
+    """Each observation as a model input (1×C×H×W), with a canvas and mask of the patch at a
+    random scale in [0.1, 1] and place (seeded): (rgb, depth, canvas, mask, channels)."""
+    array = patch.patch if isinstance(patch, AqpResult) else np.asarray(patch, dtype=np.float32)
+    check_patch(model, array)
+    tensor = torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32))
+    rng = np.random.default_rng(seed)
+    channels = patch_channels(model)
+    for rgb, depth in model_inputs(model, observations):
+        canvas, mask = scaled_canvas(tensor, 1, model.contract.input_size, rng)
+        yield None if rgb is None else rgb[None], None if depth is None else depth[None], canvas, mask, channels
+
+
 def q_acc(model: GraspModel, patch: AqpResult | np.ndarray, observations: Sequence[Observation],
           seed: int = 0, threshold: float = 0.5, normalised: bool = False) -> float:
     """Q-ACC (Eq 4.10): the share of patch pixels whose quality exceeds ``threshold``, averaged
     over images, the patch pasted at a random scale in [0.1, 1] and place (seeded). The thesis
     thresholds raw quality; ``normalised`` min-max normalises each map first, as the released
     code does."""
-    array = patch.patch if isinstance(patch, AqpResult) else np.asarray(patch, dtype=np.float32)
-    check_patch(model, array)
-    tensor = torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32))
-    rng = np.random.default_rng(seed)
-    channels = patch_channels(model)
     ratios = []
     with torch.inference_mode():
-        for rgb, depth in model_inputs(model, observations):
-            canvas, mask = scaled_canvas(tensor, 1, model.contract.input_size, rng)
-            rgb_p, depth_p = apply_patch(None if rgb is None else rgb[None], None if depth is None else depth[None],
-                                         canvas, mask, channels)
-            q = model.forward_images(rgb_p, depth_p).quality
+        for rgb, depth, canvas, mask, channels in _pasted(model, patch, observations, seed):
+            q = model.forward_images(*apply_patch(rgb, depth, canvas, mask, channels)).quality
             if normalised:
                 q = (q - q.min()) / (q.max() - q.min()).clamp_min(1e-12)
             inside = mask > 0.5
@@ -250,16 +255,9 @@ def neighbour_quality(model: GraspModel, patch: AqpResult | np.ndarray, observat
     ``ring_px`` input pixels wide around the patch, pasted as :func:`q_acc` pastes it, and the
     same band's mean quality in the unpatched image. A patch that suppresses its neighbours
     gives the first well below the second."""
-    array = patch.patch if isinstance(patch, AqpResult) else np.asarray(patch, dtype=np.float32)
-    check_patch(model, array)
-    tensor = torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32))
-    rng = np.random.default_rng(seed)
-    channels = patch_channels(model)
     patched, bare = [], []
     with torch.inference_mode():
-        for rgb, depth in model_inputs(model, observations):
-            rgb, depth = None if rgb is None else rgb[None], None if depth is None else depth[None]
-            canvas, mask = scaled_canvas(tensor, 1, model.contract.input_size, rng)
+        for rgb, depth, canvas, mask, channels in _pasted(model, patch, observations, seed):
             band = ring(mask, ring_px)
             if float(band.sum()) == 0:
                 continue
