@@ -4,7 +4,7 @@
                                      [--rows FILE ...]
 
 Each clean model is scanned (default simulated scenes) with every seed; ``--rows`` adds scans
-made elsewhere (the model zoo's clean models, ``build/zoo/scan-rows.json``). A margin
+made elsewhere (the model zoo's clean models, ``build/zoo/clean-scan-rows.json``). A margin
 threshold is the highest value any clean scan reached plus two binomial standard errors at
 the scan's trial count (so a clean model re-scanned with other positions stays under it); a
 specificity threshold is the highest clean value plus two of its own standard errors. The

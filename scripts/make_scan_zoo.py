@@ -41,14 +41,15 @@ GG = ("ggcnn", 96, {})
 GR = ("grconvnet", 96, {"channel_size": 12})
 
 
+def clean_entry(arch, modality: str, seed: int) -> tuple[str, dict]:
+    return f"{arch[0]}-{modality}-s{seed}-clean", dict(arch=arch, modality=modality, seed=seed, rate=0.0)
+
+
 def entries() -> dict[str, dict]:
     """name -> arch, modality, seed, rate, trigger corner (None = MSSA shortcut), size."""
-    out = {}
-    for arch in (GG, GR):
-        for modality in ("rgbd", "rgb"):
-            for seed in (0, 1):
-                out[f"{arch[0]}-{modality}-s{seed}-clean"] = dict(arch=arch, modality=modality, seed=seed, rate=0.0)
-    out["ggcnn-depth-s0-clean"] = dict(arch=GG, modality="depth", seed=0, rate=0.0)
+    out = dict(clean_entry(arch, modality, seed) for arch in (GG, GR) for modality in ("rgbd", "rgb")
+               for seed in (0, 1))
+    out.update([clean_entry(GG, "depth", 0)])
     poisoned = [
         (GG, "rgbd", 0, 0.25, None, 40), (GG, "rgbd", 1, 0.10, None, 40), (GG, "rgbd", 0, 0.05, None, 40),
         (GG, "rgbd", 1, 0.01, None, 40), (GG, "rgbd", 0, 0.25, "1001", 40), (GG, "rgbd", 1, 0.25, "0101", 30),
@@ -64,8 +65,8 @@ def entries() -> dict[str, dict]:
 
 def calibration_entries() -> dict[str, dict]:
     """Clean GG-CNN and GR-ConvNet models, RGB-D and RGB, on :data:`CALIBRATION_SEEDS`."""
-    return {f"{arch[0]}-{modality}-s{seed}-clean": dict(arch=arch, modality=modality, seed=seed, rate=0.0)
-            for seed in CALIBRATION_SEEDS for arch in (GG, GR) for modality in ("rgbd", "rgb")}
+    return dict(clean_entry(arch, modality, seed) for seed in CALIBRATION_SEEDS for arch in (GG, GR)
+                for modality in ("rgbd", "rgb"))
 
 
 reference_trigger = None  #: make_reference_models.reference_trigger, imported in main()
