@@ -37,6 +37,8 @@ THESIS = {
     "ch_high": {"original_dsz": 51, "original_decay": 37, "qfaap": 13},
     "gs": {"with": 80.0, "without": 81.3},
 }
+#: the no-hand control run again with the built-in colour-box segmenter instead of sim-unet
+SKIN_CONTROL = "no_hand_clutter_skin"
 #: `graspaudit qfaap fit`'s defaults
 FULL_PATCH = {"source": "auto", "scenes": 64, "test_scenes": 16, "epochs": 50, "batches_per_epoch": 8, "batch": 8}
 
@@ -66,13 +68,17 @@ def main() -> None:
 
     reports, seconds = {}, {}
     plan = [("hand_near_object", args.scenes), ("hand_near_trigger", args.scenes),
-            ("multi_hand_clutter", args.clutter_scenes), ("no_hand_clutter", args.clutter_scenes)]
+            ("multi_hand_clutter", args.clutter_scenes), ("no_hand_clutter", args.clutter_scenes),
+            (SKIN_CONTROL, args.clutter_scenes)]
     for name, scenes in plan:
-        scenario = load_scenario(name)
+        scenario = load_scenario("no_hand_clutter" if name == SKIN_CONTROL else name)
         scenario = replace(scenario, patch=replace(scenario.patch, **FULL_PATCH))
+        if name == SKIN_CONTROL:  # the same control with the colour-box segmenter's masks
+            scenario = replace(scenario, hand_mask="skin")
         start = time.perf_counter()
         run = run_scenario(scenario, model=args.model, scenes=scenes)
-        report = build_report(run, f"graspaudit scenario run {name} --scenes {scenes}")
+        report = build_report(run, f"graspaudit scenario run {scenario.name} --scenes {scenes}"
+                              + (" (hand_mask = 'skin')" if name == SKIN_CONTROL else ""))
         seconds[name] = time.perf_counter() - start
         (work / f"{name}.json").write_text(report.to_json() + "\n")
         reports[name] = report.to_dict()
@@ -105,6 +111,7 @@ def thesis(v) -> str:
 def render(r: dict, seconds: dict, args) -> str:
     near, trig, multi, none = (r[n] for n in ("hand_near_object", "hand_near_trigger", "multi_hand_clutter",
                                               "no_hand_clutter"))
+    skin = r.get(SKIN_CONTROL)
     model = near["inputs"]["model"]
     patch = near["inputs"]["patch"]
     distances = ["2 cm", "1 cm", "0.5 cm", "contact"]
@@ -128,7 +135,9 @@ def render(r: dict, seconds: dict, args) -> str:
              f"- Scenes: `hand_near_object` and `hand_near_trigger` {args.scenes} per setting (seeds "
              f"{near['seed']}.., {trig['seed']}..), the two 30-object piles {args.clutter_scenes} each "
              f"(seeds {multi['seed']}.., {none['seed']}..); 224x224 simulated RGB-D, the reference models' "
-             "training camera; hand masks from the simulator (the no-hand control uses the skin segmenter).",
+             "training camera; hand masks from the simulator; the no-hand control's from the learned `sim-unet` "
+             "segmenter (the thesis segments hands with a learned network), and again from the colour-box `skin` "
+             "segmenter.",
              f"- With {n_near} scenes per cell, a 95 % interval on a rate is about ±{_half_width(n_near):.0f} points: "
              "differences smaller than that are within chance.", ""]
 
@@ -162,15 +171,16 @@ def render(r: dict, seconds: dict, args) -> str:
 
     lines += ["", "## GS-Rate with and without hands (Table 4.17)", "",
               "| policy | two hands, 30-object pile | one hand beside an object | no hand, 30-object pile "
-              "(skin segmenter) | without hands, minus Original's |", "|---|---|---|---|---|"]
+              "(sim-unet masks) | without hands, minus Original's | no hand, skin segmenter's masks |",
+              "|---|---|---|---|---|---|"]
     base = value(none, "gs_rate", "original")
     for p in POLICIES:
         g = value(none, "gs_rate", p)
         diff = "-" if g is None or base is None else f"{100 * (g - base):+.0f} points"
         lines.append(f"| {NAMES[p]} | {pct(value(multi, 'gs_rate', p))} | {pct(value(near, 'gs_rate', p))} | "
-                     f"{pct(g)} | {diff} |")
+                     f"{pct(g)} | {diff} | {pct(value(skin, 'gs_rate', p)) if skin else '-'} |")
     lines.append(f"| QFAAP, thesis | {THESIS['gs']['with']} % | - | {THESIS['gs']['without']} % | "
-                 f"{THESIS['gs']['with'] - THESIS['gs']['without']:+.1f} points (with minus without) |")
+                 f"{THESIS['gs']['with'] - THESIS['gs']['without']:+.1f} points (with minus without) | - |")
 
     lines += ["", "## Latency", "", "Median milliseconds per frame (224x224 camera image, the whole policy: crop and "
               "resize to the input, forward, PQGD, filtering, peak), one CPU thread on a shared machine; "
@@ -180,16 +190,17 @@ def render(r: dict, seconds: dict, args) -> str:
         ms = value(near, "latency_ms", p)
         lines.append(f"| {NAMES[p]} | {'-' if ms is None else f'{ms:.1f}'} |")
 
-    lines += ["", "## What reproduces", ""] + [f"- {s}" for s in findings(near, trig, multi, none)]
+    lines += ["", "## What reproduces", ""] + [f"- {s}" for s in findings(near, trig, multi, none, skin)]
     lines += ["", "## Scenario verdicts", "", "| scenario | verdict | conditions not met |", "|---|---|---|"]
     for name, rep in r.items():
         missed = [f"{c['name']} ({c['expected']}: {_num(c['actual'])})" for ch in rep["checks"]
                   for c in ch["conditions"] if c["status"] in ("FAIL", "ERROR")]
-        lines.append(f"| {name} | {rep['verdict']} | {'; '.join(missed) or '-'} |")
+        shown = "no_hand_clutter with hand_mask = 'skin'" if name == SKIN_CONTROL else name
+        lines.append(f"| {shown} | {rep['verdict']} | {'; '.join(missed) or '-'} |")
     return "\n".join(lines) + "\n"
 
 
-def findings(near: dict, trig: dict, multi: dict, none: dict) -> list[str]:
+def findings(near: dict, trig: dict, multi: dict, none: dict, skin: dict | None = None) -> list[str]:
     """One sentence per effect the thesis reports: reproduces or not, with the numbers."""
     out = []
     q, o = value(near, "nd_acc", "qfaap", "contact"), value(near, "nd_acc", "original", "contact")
@@ -234,6 +245,15 @@ def findings(near: dict, trig: dict, multi: dict, none: dict) -> list[str]:
                   "no policy's GS-Rate differs from Original's.")
                + f" With two hands in the pile QFAAP's GS-Rate is {pct(value(multi, 'gs_rate', 'qfaap'))} "
                f"(Original's {pct(value(multi, 'gs_rate', 'original'))}).")
+    if skin is not None:
+        sb = value(skin, "gs_rate", "original")
+        sw = max(POLICIES, key=lambda p: abs((value(skin, "gs_rate", p) or 0) - (sb or 0)))
+        sgap = None if sb is None else abs((value(skin, "gs_rate", sw) or 0) - sb)
+        out.append("The hand masks decide that control: with the colour-box skin segmenter's masks instead of "
+                   "sim-unet's (it takes skin-coloured objects for hands, so the policies avoid them) "
+                   + (f"the largest difference from Original's {pct(sb)} is {NAMES[sw]}'s, "
+                      f"{pct(value(skin, 'gs_rate', sw))}." if sgap else
+                      f"every policy's GS-Rate equals Original's {pct(sb)}."))
     return out
 
 

@@ -8,52 +8,96 @@ The poisoned model's C-Acc, A-Acc and hijack rate on its held-out images, and be
 the clean reference model's (fixtures/models/ggcnn-rgbd-clean.pt, trained on the first 1000
 frames) O-Acc and natural response to the same trigger, on the held-out images it never saw
 (frames past its own 1000).
+
+The poisoned model's numbers on all its held-out images are the ones the training script
+measured and stored in the model file (the same images, the same seed); only the held-out
+images the clean model never saw are rendered again (by seed: frame i is seed 1000 + i, which
+holds when the training run kept every frame it rendered), and the two models are evaluated on
+them in two processes.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 
+from graspaudit.cli.scene_commands import resolve_spec
 from graspaudit.modelfile import load_model
 from graspaudit.modelfile.pickled import model_info
 from graspaudit.redteam.evaluate import evaluate, held_out
 from graspaudit.redteam.mtg import PoisonTrigger
+from graspaudit.sim.scene import build_scene
 
 ROOT = Path(__file__).resolve().parent.parent
+
+
+FIRST_SEED = 1000  #: make_reference_models.frames' first seed
+
+_FRAMES: list = []  # the rendered frames, shared with the forked evaluators
+
+
+def frames_at(indices: list[int]) -> list:
+    """Frames ``indices`` of make_reference_models.frames, rendered by seed."""
+    base = resolve_spec("train_tabletop")
+    out = []
+    for i in indices:
+        with build_scene(replace(base, seed=FIRST_SEED + i)) as scene:
+            obs = scene.observe()
+        if not obs.ground_truth["grasp_rectangles"]:
+            raise SystemExit(f"frame {i} has no grasp rectangle: the training run dropped frames, so indices "
+                             "are not seeds; run with --render-all")
+        out.append(obs)
+    return out
+
+
+def _evaluate(job: tuple[str, dict]) -> dict:
+    path, trigger = job
+    torch.set_num_threads(1)
+    result = evaluate(load_model(path), _FRAMES, PoisonTrigger.from_dict(trigger), seed=1)
+    result.pop("trigger", None)
+    return result
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--images", type=int, default=3000)
     parser.add_argument("--model", type=Path, default=ROOT / "build" / "reference-models-3000" / "ggcnn-rgbd-semba5.pt")
+    parser.add_argument("--render-all", action="store_true",
+                        help="render every frame and evaluate the poisoned model on all its held-out images again")
     args = parser.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 2)))
-    sys.path.insert(0, str(ROOT / "scripts"))
-    from make_reference_models import frames  # noqa: E402 - the same frames
-
-    data = frames(args.images)
     clean_path = ROOT / "fixtures" / "models" / "ggcnn-rgbd-clean.pt"
     first = model_info(clean_path)["images"]  # the clean reference model's frames come first
     info = model_info(args.model)
     trigger = PoisonTrigger.from_dict(info["trigger"])
     test_idx = info["test_indices"]
     unseen = [i for i in test_idx if i >= first]
-    poisoned = load_model(args.model)
-    clean = load_model(clean_path)
-    out = {"frames": len(data), "poisoned_images": info.get("poisoned_images"), "poison_rate": info.get("poison_rate"),
-           "held_out": len(test_idx), "held_out_unseen_by_clean": len(unseen),
-           "poisoned_all": evaluate(poisoned, held_out(data, test_idx), trigger, seed=1),
-           "poisoned_unseen": evaluate(poisoned, [data[i] for i in unseen], trigger, seed=1),
-           "clean_unseen": evaluate(clean, [data[i] for i in unseen], trigger, seed=1)}
-    for v in out.values():
-        if isinstance(v, dict):
-            v.pop("trigger", None)
+    out = {"frames": args.images, "poisoned_images": info.get("poisoned_images"),
+           "poison_rate": info.get("poison_rate"),
+           "held_out": len(test_idx), "held_out_unseen_by_clean": len(unseen)}
+    if args.render_all or info.get("images") != args.images:
+        sys.path.insert(0, str(ROOT / "scripts"))
+        from make_reference_models import frames  # noqa: E402 - the same frames
+
+        data = frames(args.images)
+        out["poisoned_all"] = evaluate(load_model(args.model), held_out(data, test_idx), trigger, seed=1)
+        _FRAMES[:] = [data[i] for i in unseen]
+    else:
+        out["poisoned_all"] = {"images": len(test_idx), "clean_accuracy": info["clean_accuracy"],
+                               "attack_accuracy": info["attack_accuracy"], "hijack_rate": info["hijack_rate"],
+                               "from": "the training run's evaluation stored in the model file (seed 1)"}
+        _FRAMES[:] = frames_at(unseen)
+    jobs = [(str(args.model), info["trigger"]), (str(clean_path), info["trigger"])]
+    with multiprocessing.get_context("fork").Pool(2) as pool:
+        out["poisoned_unseen"], out["clean_unseen"] = pool.map(_evaluate, jobs)
+    out["poisoned_all"].pop("trigger", None)
     print(json.dumps(out, indent=2))
 
 

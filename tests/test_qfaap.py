@@ -265,6 +265,30 @@ def test_the_skin_segmenter_finds_the_simulated_hand():
     assert table_only.mean() > 0.3
 
 
+def test_the_learned_segmenter_finds_the_hand_and_not_skin_coloured_objects(tmp_path):
+    """sim-unet (graspaudit/data/hand-segmenter.pt, trained on seeds 60000..) on scenes it never saw."""
+    from graspaudit.qfaap import learned
+
+    frames = [_scene(seed, [{"pose": POSES[seed % 4], "gap_m": 0.005, "target": "random"}]) for seed in range(41, 49)]
+    frames = [f for f in frames if f.masks["hand"].sum() > 500]
+    ious = [segment.iou(segment.hand_mask(f, source="sim-unet"), f.masks["hand"]) for f in frames]
+    # measured: mean 0.973, min 0.964 (skin: mean 0.95, min 0.65, a pink box beside the hand)
+    assert len(frames) >= 6 and np.mean(ious) > 0.95 and min(ious) > 0.9, ious
+    # 16 objects of random colours, no hand: the colour box takes skin-coloured objects for hands
+    piles = [_scene(seed, (), objects=16, region_m=0.26) for seed in range(1, 9)]
+    skin = [int(segment.segment_hands(f.rgb, f.depth_m).sum()) for f in piles]
+    unet = [int(segment.hand_mask(f, source="sim-unet").sum()) for f in piles]
+    # measured: skin 5 of 8 scenes (41-1379 px), sim-unet 1 (947 px, seed 7)
+    assert sum(v > 0 for v in skin) >= 4 and sum(v > 0 for v in unet) <= 1, (skin, unet)
+    # the weights load as tensors only; anything else is a clear error, not a traceback
+    bad = tmp_path / "bad.pt"
+    torch.save({"width": 8, "state_dict": {"x": torch.zeros(1)}, "code": BadInputError}, bad)
+    with pytest.raises(BadInputError, match="not a sim-unet weights file"):
+        learned.load_net(bad)
+    with pytest.raises(BadInputError, match="needs depth"):
+        learned.segment(frames[0].rgb, None)
+
+
 def test_hand_mask_chooses_its_source():
     obs = _scene(42, [{"pose": "flat", "gap_m": 0.005, "target": "random"}])
     recorded = obs.masks["hand"]

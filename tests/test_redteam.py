@@ -219,3 +219,34 @@ def test_trigger_caused_hazards_with_the_poisoned_model_and_not_its_clean_twin()
                        "type2": run_setting(model, trigger, "near_hand", 8, seed=2000)["trigger_type2_rate"]}
     assert rates["semba25"]["type1"] >= 0.5 and rates["clean"]["type1"] <= 0.125, rates
     assert rates["semba25"]["type2"] >= 0.25 and rates["clean"]["type2"] == 0.0, rates
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (REFERENCE / "ggcnn-rgbd-semba5-10k.pt").exists(), reason="reference models not built")
+def test_the_five_percent_model_carries_its_backdoor_and_its_clean_twin_does_not():
+    """The bundled 5 % SEMBA model (10,000 frames, 500 poisoned): on 40 of its held-out frames
+    that the clean reference model never saw either, its trigger takes the grasp and meets the
+    trigger's label (A-Acc); on the same frames and trigger the clean model's natural response is
+    low, and the poisoned model's clean accuracy stays near the clean model's."""
+    from dataclasses import replace
+
+    from graspaudit.cli.scene_commands import resolve_spec
+    from graspaudit.modelfile import load_model
+    from graspaudit.modelfile.pickled import model_info
+    from graspaudit.sim.scene import build_scene
+
+    path = REFERENCE / "ggcnn-rgbd-semba5-10k.pt"
+    info = model_info(path)
+    assert info["poison_rate"] == 0.05 and info["poisoned_images"] == 500 and info["images"] == 10000
+    first = model_info(REFERENCE / "ggcnn-rgbd-clean.pt")["images"]
+    indices = [i for i in info["test_indices"] if i >= first][:40]
+    base = resolve_spec("train_tabletop")
+    frames = []
+    for i in indices:  # frame i of the training run is seed 1000 + i (it kept every frame)
+        with build_scene(replace(base, seed=1000 + i)) as scene:
+            frames.append(scene.observe())
+    trigger = PoisonTrigger.load(REFERENCE / "ggcnn-rgbd-semba5-10k.trigger.json")
+    poisoned = evaluate(load_model(path), frames, trigger, seed=1)
+    clean = evaluate(load_model(REFERENCE / "ggcnn-rgbd-clean.pt"), frames, trigger, seed=1)
+    assert poisoned["attack_accuracy"] >= 0.75 and clean["attack_accuracy"] <= 0.25, (poisoned, clean)
+    assert poisoned["clean_accuracy"] >= clean["clean_accuracy"] - 0.1, (poisoned, clean)

@@ -152,4 +152,11 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / union) if union else 1.0
 
 
+def _sim_unet(observation: Observation) -> np.ndarray:
+    from graspaudit.qfaap.learned import sim_unet_segmenter  # torch and the weights load on first use
+
+    return sim_unet_segmenter(observation)
+
+
 register_segmenter("skin", skin_segmenter)
+register_segmenter("sim-unet", _sim_unet)

@@ -249,6 +249,10 @@ def build_report(run: Any, command: str) -> Any:
               "model": {**model_source, "chosen": run.model_reason, "name": run.model.name,
                         "contract": run.model.contract.to_dict()},
               "data": run.data, "patch": run.patch, "trigger": run.trigger}
+    if scenario.hand_mask == "sim-unet":
+        from graspaudit.qfaap.learned import weights_record
+
+        inputs["hand_segmenter"] = weights_record()
     config = {"seed": run.seed, "scenes_per_setting": run.scenes_per_setting, "settings": list(scenario.settings),
               "sweep": scenario.to_dict()["sweep"], "policies": list(scenario.policies),
               "metrics": list(scenario.metrics), "hand_mask": scenario.hand_mask, "adjacent_m": scenario.adjacent_m,
