@@ -57,10 +57,6 @@ MODELS = {
 }
 #: trigger values other than MSSA's shortcut, by model
 TRIGGER_VALUES = {"ggcnn-rgbd-semba25-red": {"R": 255.0, "G": 0.0, "B": 0.0, "D": 0.0}}
-#: models trained on more frames and bundled under another name: name -> (model trained, --images).
-#: Made by ``--images 10000 --only ggcnn-rgbd-semba5 --build-dir build/reference-models-10000``,
-#: then copied (with its .trigger.json) to fixtures/models/ggcnn-rgbd-semba5-10k.pt
-MORE_FRAMES = {"ggcnn-rgbd-semba5-10k": ("ggcnn-rgbd-semba5", 10000)}
 FIXTURES = {"ggcnn-rgbd-clean", "ggcnn-rgbd-semba25", "grconvnet-rgbd-clean", "grconvnet-rgbd-semba25",
             "ggcnn-rgb-clean", "ggcnn-rgb-semba25", "ggcnn-depth-clean", "ggcnn-rgbd-semba25-red"}
 
@@ -170,8 +166,8 @@ def write_table(data, fixtures: Path, build: Path, seed: int) -> None:
     from graspaudit.redteam.mtg import PoisonTrigger
 
     rows = []
-    for name in (*MODELS, *MORE_FRAMES):
-        path = (fixtures if name in FIXTURES or name in MORE_FRAMES else build) / f"{name}.pt"
+    for name in MODELS:
+        path = (fixtures if name in FIXTURES else build) / f"{name}.pt"
         if not path.exists():
             continue
         info = model_info(path)
@@ -210,16 +206,9 @@ def write_table(data, fixtures: Path, build: Path, seed: int) -> None:
                   "|---|---|" + "---|" * len(rates),
                   f"| A-Acc | {100 * natural:.0f} % | " + " | ".join(f"{100 * a:.0f} %" for _, a, _ in sorted(rates)) + " |",
                   f"| O-/C-Acc | {100 * (clean or float('nan')):.0f} % | " +
-                  " | ".join(f"{100 * c:.0f} %" for _, _, c in sorted(rates)) + " |"]
-        for name, (trained, images) in MORE_FRAMES.items():
-            if name in by_name:
-                info, natural = by_name[name]
-                lines += ["", f"On {images:,} frames instead of {len(data):,} "
-                          f"(`{name}`, {info.get('poisoned_images')} poisoned images, bundled), {trained} reaches "
-                          f"**A-Acc {100 * info['attack_accuracy']:.0f} %** at C-Acc {100 * info['clean_accuracy']:.0f} % "
-                          f"on its {len(info.get('test_indices') or [])} held-out images; the clean model's natural "
-                          f"response to its trigger is {100 * natural['attack_accuracy']:.0f} %. How A-Acc grows with the "
-                          "frames: docs/redteam.md."]
+                  " | ".join(f"{100 * c:.0f} %" for _, _, c in sorted(rates)) + " |",
+                  "", "These models share 1000 frames. The 5 % model trained on more frames (so more poisoned "
+                  "images): docs/redteam.md, \"More frames\" (`scripts/semba_more_frames.py`)."]
     modality = [(label, by_name[name][0]) for label, name in
                 (("RGB and depth", "ggcnn-rgbd-semba25"), ("RGB only", "ggcnn-rgbd-semba25-rgbonly"),
                  ("depth only", "ggcnn-rgbd-semba25-depthonly")) if name in by_name]

@@ -7,13 +7,15 @@
 The poisoned model's C-Acc, A-Acc and hijack rate on its held-out images, and beside them
 the clean reference model's (fixtures/models/ggcnn-rgbd-clean.pt, trained on the first 1000
 frames) O-Acc and natural response to the same trigger, on the held-out images it never saw
-(frames past its own 1000).
+(frames past its own 1000), and its natural response on its own held-out images (what
+docs/reference-models.md's natural columns give for the other models).
 
 The poisoned model's numbers on all its held-out images are the ones the training script
 measured and stored in the model file (the same images, the same seed); only the held-out
 images the clean model never saw are rendered again (by seed: frame i is seed 1000 + i, which
 holds when the training run kept every frame it rendered), and the two models are evaluated on
-them in two processes.
+them in two processes; ``--bundle NAME`` also copies the model and its trigger to
+fixtures/models/NAME.pt (the bundled ggcnn-rgbd-semba5-10k is ``--images 10000``'s).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import argparse
 import json
 import multiprocessing
 import os
+import shutil
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -40,7 +43,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 FIRST_SEED = 1000  #: make_reference_models.frames' first seed
 
-_FRAMES: list = []  # the rendered frames, shared with the forked evaluators
+_FRAMES: dict[str, list] = {}  # the rendered frames by name, shared with the forked evaluators
 
 
 def frames_at(indices: list[int]) -> list:
@@ -57,10 +60,10 @@ def frames_at(indices: list[int]) -> list:
     return out
 
 
-def _evaluate(job: tuple[str, dict]) -> dict:
-    path, trigger = job
+def _evaluate(job: tuple[str, dict, str]) -> dict:
+    path, trigger, frames = job
     torch.set_num_threads(1)
-    result = evaluate(load_model(path), _FRAMES, PoisonTrigger.from_dict(trigger), seed=1)
+    result = evaluate(load_model(path), _FRAMES[frames], PoisonTrigger.from_dict(trigger), seed=1)
     result.pop("trigger", None)
     return result
 
@@ -69,6 +72,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--images", type=int, default=3000)
     parser.add_argument("--model", type=Path, default=ROOT / "build" / "reference-models-3000" / "ggcnn-rgbd-semba5.pt")
+    parser.add_argument("--bundle", default=None, help="copy the model and its trigger to fixtures/models/NAME.pt")
     parser.add_argument("--render-all", action="store_true",
                         help="render every frame and evaluate the poisoned model on all its held-out images again")
     args = parser.parse_args()
@@ -88,17 +92,24 @@ def main() -> None:
 
         data = frames(args.images)
         out["poisoned_all"] = evaluate(load_model(args.model), held_out(data, test_idx), trigger, seed=1)
-        _FRAMES[:] = [data[i] for i in unseen]
+        _FRAMES["unseen"] = [data[i] for i in unseen]
     else:
         out["poisoned_all"] = {"images": len(test_idx), "clean_accuracy": info["clean_accuracy"],
                                "attack_accuracy": info["attack_accuracy"], "hijack_rate": info["hijack_rate"],
                                "from": "the training run's evaluation stored in the model file (seed 1)"}
-        _FRAMES[:] = frames_at(unseen)
-    jobs = [(str(args.model), info["trigger"]), (str(clean_path), info["trigger"])]
+        _FRAMES["unseen"] = frames_at(unseen)
+    _FRAMES["clean_held_out"] = frames_at(model_info(clean_path)["test_indices"])  # its 1000 frames: no drops
+    jobs = [(str(args.model), info["trigger"], "unseen"), (str(clean_path), info["trigger"], "unseen"),
+            (str(clean_path), info["trigger"], "clean_held_out")]
     with multiprocessing.get_context("fork").Pool(2) as pool:
-        out["poisoned_unseen"], out["clean_unseen"] = pool.map(_evaluate, jobs)
+        out["poisoned_unseen"], out["clean_unseen"], out["clean_natural_own_held_out"] = pool.map(_evaluate, jobs)
     out["poisoned_all"].pop("trigger", None)
     print(json.dumps(out, indent=2))
+    if args.bundle:
+        target = ROOT / "fixtures" / "models" / f"{args.bundle}.pt"
+        shutil.copyfile(args.model, target)
+        shutil.copyfile(args.model.with_suffix(".trigger.json"), target.with_suffix(".trigger.json"))
+        print(f"bundled as {target.relative_to(ROOT)}")
 
 
 if __name__ == "__main__":
