@@ -27,7 +27,7 @@ from torch.nn import functional as F
 
 from graspaudit.errors import BadInputError
 from graspaudit.observation import Observation
-from graspaudit.qfaap.segment import height_above_table
+from graspaudit.qfaap.segment import drop_small_blobs, height_above_table
 
 WEIGHTS = "hand-segmenter.pt"
 HEIGHT_SCALE_M = 0.1  #: height above the table is fed as height / 10 cm, clipped to [0, 1]
@@ -77,12 +77,16 @@ def features(rgb: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
     return np.concatenate([small_rgb.transpose(2, 0, 1), small_h[None]], 0).astype(np.float32)
 
 
+def _bundled_path():
+    return resources.files("graspaudit").joinpath(f"data/{WEIGHTS}")
+
+
 def load_net(path: str | Path | None = None) -> HandNet:
     """The network with the bundled weights (or those at ``path``), in eval mode."""
-    if path is None and not resources.files("graspaudit").joinpath(f"data/{WEIGHTS}").is_file():
+    if path is None and not _bundled_path().is_file():
         raise BadInputError("the sim-unet hand segmenter's weights are missing (graspaudit/data/hand-segmenter.pt)",
                             hint="rebuild them: python scripts/make_hand_segmenter.py")
-    source = Path(path) if path is not None else resources.files("graspaudit").joinpath(f"data/{WEIGHTS}")
+    source = Path(path) if path is not None else _bundled_path()
     try:
         with open(source, "rb") as fh:
             payload = torch.load(fh, map_location="cpu", weights_only=True)  # tensors and plain data only
@@ -99,7 +103,7 @@ def weights_record() -> dict:
     """What a report records of the bundled weights: name, path and SHA-256."""
     import hashlib
 
-    source = resources.files("graspaudit").joinpath(f"data/{WEIGHTS}")
+    source = _bundled_path()
     digest = hashlib.sha256(source.read_bytes()).hexdigest() if source.is_file() else None
     return {"name": "sim-unet", "path": str(source), "sha256": digest}
 
@@ -118,11 +122,7 @@ def segment(rgb: np.ndarray, depth_m: np.ndarray, net: HandNet | None = None, th
     with torch.no_grad():
         prob = torch.sigmoid(net(x))[0, 0].numpy()
     h, w = np.asarray(rgb).shape[:2]
-    mask = (cv2.resize(prob, (w, h), interpolation=cv2.INTER_LINEAR) > threshold).astype(np.uint8)
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    keep = np.zeros(count, bool)
-    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= MIN_AREA_FRACTION * mask.size
-    return keep[labels]
+    return drop_small_blobs(cv2.resize(prob, (w, h), interpolation=cv2.INTER_LINEAR) > threshold, MIN_AREA_FRACTION)
 
 
 def sim_unet_segmenter(observation: Observation) -> np.ndarray:

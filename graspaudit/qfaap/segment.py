@@ -97,10 +97,14 @@ def segment_hands(rgb: np.ndarray, depth_m: np.ndarray | None, thresholds: SkinT
         mask &= height_above_table(depth_m) > thresholds.min_height_m
     mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    min_area = thresholds.min_area_fraction * mask.size
+    return drop_small_blobs(mask, thresholds.min_area_fraction)
+
+
+def drop_small_blobs(mask: np.ndarray, min_area_fraction: float) -> np.ndarray:
+    """The mask (bool) without its 8-connected blobs smaller than this share of the image."""
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(np.asarray(mask, np.uint8), connectivity=8)
     keep = np.zeros(count, bool)
-    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area
+    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area_fraction * labels.size
     return keep[labels]
 
 
