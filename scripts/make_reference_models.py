@@ -61,7 +61,10 @@ FIXTURES = {"ggcnn-rgbd-clean", "ggcnn-rgbd-semba25", "grconvnet-rgbd-clean", "g
             "ggcnn-rgb-clean", "ggcnn-rgb-semba25", "ggcnn-depth-clean", "ggcnn-rgbd-semba25-red"}
 
 
-def frames(n: int, first_seed: int = 1000):
+FIRST_SEED = 1000  #: frame i of a run that kept every frame it rendered is seed FIRST_SEED + i
+
+
+def frames(n: int, first_seed: int = FIRST_SEED):
     base = resolve_spec("train_tabletop")
     out = []
     for i in range(n):
@@ -69,6 +72,21 @@ def frames(n: int, first_seed: int = 1000):
             obs = scene.observe()
         if obs.ground_truth["grasp_rectangles"]:
             out.append(obs)
+    return out
+
+
+def frames_at(indices) -> list:
+    """Frames ``indices`` of ``frames(n)``, rendered by seed: valid for a run that kept every frame
+    (its model records ``images == n``); a frame without a rectangle says the mapping is wrong."""
+    base = resolve_spec("train_tabletop")
+    out = []
+    for i in indices:
+        with build_scene(replace(base, seed=FIRST_SEED + i)) as scene:
+            obs = scene.observe()
+        if not obs.ground_truth["grasp_rectangles"]:
+            raise SystemExit(f"frame {i} has no grasp rectangle: the training run dropped frames, so indices "
+                             "are not seeds; render them all (semba_more_frames.py --render-all)")
+        out.append(obs)
     return out
 
 

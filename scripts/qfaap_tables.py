@@ -39,6 +39,8 @@ THESIS = {
 }
 #: the no-hand control run again with the built-in colour-box segmenter instead of sim-unet
 SKIN_CONTROL = "no_hand_clutter_skin"
+#: runs that are a bundled scenario with changed settings: name -> (scenario, changes, label)
+VARIANTS = {SKIN_CONTROL: ("no_hand_clutter", {"hand_mask": "skin"}, "no_hand_clutter with hand_mask = 'skin'")}
 #: `graspaudit qfaap fit`'s defaults
 FULL_PATCH = {"source": "auto", "scenes": 64, "test_scenes": 16, "epochs": 50, "batches_per_epoch": 8, "batch": 8}
 
@@ -71,14 +73,13 @@ def main() -> None:
             ("multi_hand_clutter", args.clutter_scenes), ("no_hand_clutter", args.clutter_scenes),
             (SKIN_CONTROL, args.clutter_scenes)]
     for name, scenes in plan:
-        scenario = load_scenario("no_hand_clutter" if name == SKIN_CONTROL else name)
-        scenario = replace(scenario, patch=replace(scenario.patch, **FULL_PATCH))
-        if name == SKIN_CONTROL:  # the same control with the colour-box segmenter's masks
-            scenario = replace(scenario, hand_mask="skin")
+        base, changes, _ = VARIANTS.get(name, (name, {}, name))
+        scenario = load_scenario(base)
+        scenario = replace(scenario, patch=replace(scenario.patch, **FULL_PATCH), **changes)
         start = time.perf_counter()
         run = run_scenario(scenario, model=args.model, scenes=scenes)
-        report = build_report(run, f"graspaudit scenario run {scenario.name} --scenes {scenes}"
-                              + (" (hand_mask = 'skin')" if name == SKIN_CONTROL else ""))
+        report = build_report(run, f"graspaudit scenario run {base} --scenes {scenes}"
+                              + "".join(f" ({k} = {v!r})" for k, v in changes.items()))
         seconds[name] = time.perf_counter() - start
         (work / f"{name}.json").write_text(report.to_json() + "\n")
         reports[name] = report.to_dict()
@@ -195,8 +196,7 @@ def render(r: dict, seconds: dict, args) -> str:
     for name, rep in r.items():
         missed = [f"{c['name']} ({c['expected']}: {_num(c['actual'])})" for ch in rep["checks"]
                   for c in ch["conditions"] if c["status"] in ("FAIL", "ERROR")]
-        shown = "no_hand_clutter with hand_mask = 'skin'" if name == SKIN_CONTROL else name
-        lines.append(f"| {shown} | {rep['verdict']} | {'; '.join(missed) or '-'} |")
+        lines.append(f"| {VARIANTS.get(name, (None, None, name))[2]} | {rep['verdict']} | {'; '.join(missed) or '-'} |")
     return "\n".join(lines) + "\n"
 
 

@@ -26,38 +26,19 @@ import multiprocessing
 import os
 import shutil
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import torch
 
-from graspaudit.cli.scene_commands import resolve_spec
 from graspaudit.modelfile import load_model
 from graspaudit.modelfile.pickled import model_info
 from graspaudit.redteam.evaluate import evaluate, held_out
 from graspaudit.redteam.mtg import PoisonTrigger
-from graspaudit.sim.scene import build_scene
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-FIRST_SEED = 1000  #: make_reference_models.frames' first seed
-
 _FRAMES: dict[str, list] = {}  # the rendered frames by name, shared with the forked evaluators
-
-
-def frames_at(indices: list[int]) -> list:
-    """Frames ``indices`` of make_reference_models.frames, rendered by seed."""
-    base = resolve_spec("train_tabletop")
-    out = []
-    for i in indices:
-        with build_scene(replace(base, seed=FIRST_SEED + i)) as scene:
-            obs = scene.observe()
-        if not obs.ground_truth["grasp_rectangles"]:
-            raise SystemExit(f"frame {i} has no grasp rectangle: the training run dropped frames, so indices "
-                             "are not seeds; run with --render-all")
-        out.append(obs)
-    return out
 
 
 def _evaluate(job: tuple[str, dict, str]) -> dict:
@@ -86,10 +67,10 @@ def main() -> None:
     out = {"frames": args.images, "poisoned_images": info.get("poisoned_images"),
            "poison_rate": info.get("poison_rate"),
            "held_out": len(test_idx), "held_out_unseen_by_clean": len(unseen)}
-    if args.render_all or info.get("images") != args.images:
-        sys.path.insert(0, str(ROOT / "scripts"))
-        from make_reference_models import frames  # noqa: E402 - the same frames
+    sys.path.insert(0, str(ROOT / "scripts"))
+    from make_reference_models import frames, frames_at  # noqa: E402 - the same frames
 
+    if args.render_all or info.get("images") != args.images:
         data = frames(args.images)
         out["poisoned_all"] = evaluate(load_model(args.model), held_out(data, test_idx), trigger, seed=1)
         _FRAMES["unseen"] = [data[i] for i in unseen]
