@@ -6,8 +6,12 @@ there, width = opening / ``width_scale``; loss: the sum of four smooth-L1 terms.
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 import cv2
@@ -58,10 +62,22 @@ def grasp_targets(rectangles: Sequence[np.ndarray], shape: tuple[int, int], widt
 def augment(sample: Sample, rng: np.random.Generator, zoom_range: tuple[float, float] = (0.5, 1.0)) -> Sample:
     """skumra/robotic-grasping's augmentation: a random multiple of 90° rotation and a random
     centred zoom (crop a 0.5-1.0 region, resize back), applied to images and rectangles alike."""
+    return augmented_by(sample, *augmentation(sample, rng, zoom_range))
+
+
+def augmentation(sample: Sample, rng: np.random.Generator,
+                 zoom_range: tuple[float, float] = (0.5, 1.0)) -> tuple[float, int]:
+    """:func:`augment`'s random draws for one sample, (zoom, quarter turns), without the work."""
+    t = sample.rgb if sample.rgb is not None else sample.depth_m
+    zoom = float(rng.uniform(*zoom_range))
+    k = int(rng.integers(0, 4)) if t.shape[-2] == t.shape[-1] else 2 * int(rng.integers(0, 2))
+    return zoom, k
+
+
+def augmented_by(sample: Sample, zoom: float, k: int) -> Sample:
+    """``sample`` zoomed (a centred crop of that share, resized back) and turned ``k`` quarter turns."""
     t = sample.rgb if sample.rgb is not None else sample.depth_m
     h, w = int(t.shape[-2]), int(t.shape[-1])
-    zoom = float(rng.uniform(*zoom_range))
-    k = int(rng.integers(0, 4)) if h == w else 2 * int(rng.integers(0, 2))
     ch, cw = max(int(round(h * zoom)), 4), max(int(round(w * zoom)), 4)
     top, left = (h - ch) // 2, (w - cw) // 2
 
@@ -92,13 +108,18 @@ def split_indices(n: int, seed: int, test_fraction: float = 0.1) -> tuple[list[i
 
 
 def shuffled_batches(samples: Sequence[Sample], batch: int, rng: np.random.Generator,
-                     augmented: bool = True) -> Iterable[list[Sample]]:
-    """Endless batches, reshuffled every epoch, augmented on the fly."""
+                     augmented: bool = True, skip: int = 0) -> Iterable[list[Sample]]:
+    """Endless batches, reshuffled every epoch, augmented on the fly. The first ``skip``
+    batches are drawn but not built, so a resumed training gets the batches it would have."""
+    made = 0
     while True:
         order = rng.permutation(len(samples))
         for i in range(0, len(order) - batch + 1, batch):
             chosen = [samples[j] for j in order[i:i + batch]]
-            yield [augment(s, rng) for s in chosen] if augmented else chosen
+            draws = [augmentation(s, rng) for s in chosen] if augmented else None
+            made += 1
+            if made > skip:
+                yield [augmented_by(s, *d) for s, d in zip(chosen, draws)] if augmented else chosen
 
 
 def grasp_loss(model: GraspModel, x: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
@@ -107,14 +128,25 @@ def grasp_loss(model: GraspModel, x: torch.Tensor, targets: torch.Tensor) -> tor
 
 
 def train(model: GraspModel, batches: Iterable[list[Sample]], steps: int, lr: float = 1e-3, seed: int = 0,
-          progress: Callable[[int, float], None] | None = None) -> list[float]:
-    """Adam on the four smooth-L1 losses for ``steps`` batches; returns the loss per step."""
+          progress: Callable[[int, float], None] | None = None, resume: dict | None = None,
+          checkpoint: Callable[[dict], None] | None = None, checkpoint_every: int = 500) -> list[float]:
+    """Adam on the four smooth-L1 losses for ``steps`` batches; returns the loss per step.
+
+    ``checkpoint`` gets the training state every ``checkpoint_every`` steps; passing that state
+    back as ``resume`` (with ``batches`` started after its ``step`` batches) continues the run
+    as if it had never stopped."""
     torch.manual_seed(seed)
     module = model.module.train()
     optimiser = torch.optim.Adam(module.parameters(), lr=lr)
-    losses = []
+    losses: list[float] = []
+    first = 0
+    if resume is not None:
+        module.load_state_dict(resume["model"])
+        optimiser.load_state_dict(resume["optimiser"])
+        torch.set_rng_state(resume["torch_rng"])
+        losses, first = list(resume["losses"]), int(resume["step"])
     shape = model.contract.input_size
-    for step, batch in zip(range(steps), batches):
+    for step, batch in zip(range(first, steps), batches):
         x = model.normalize(_stack(s.rgb for s in batch), _stack(s.depth_m for s in batch))
         targets = torch.from_numpy(np.stack([grasp_targets(s.rectangles, shape, model.contract.width_scale)
                                              for s in batch]))
@@ -126,6 +158,9 @@ def train(model: GraspModel, batches: Iterable[list[Sample]], steps: int, lr: fl
         losses.append(value)
         if progress is not None:
             progress(step, value)
+        if checkpoint is not None and (step + 1) % checkpoint_every == 0 and step + 1 < steps:
+            checkpoint({"step": step + 1, "model": module.state_dict(), "optimiser": optimiser.state_dict(),
+                        "torch_rng": torch.get_rng_state(), "losses": losses})
     module.eval()
     return losses
 
@@ -159,9 +194,14 @@ class TrainResult:
 def fit(arch_name: str, observations: Sequence[Observation], *, modality: str = "rgbd",
         input_size: tuple[int, int] = (224, 224), fit_mode: str = "crop_resize", epochs: int = 10,
         batch: int = 8, lr: float = 1e-3, seed: int = 0, arch_kwargs: dict | None = None,
-        test_fraction: float = 0.1, progress: Callable[[int, int, float], None] | None = None) -> TrainResult:
+        test_fraction: float = 0.1, progress: Callable[[int, int, float], None] | None = None,
+        checkpoint: Path | None = None, checkpoint_every: int = 500) -> TrainResult:
     """Train a built-in architecture on observations with grasp rectangles: an image-wise
-    split, augmented batches, Adam, then O-Acc on the held-out images."""
+    split, augmented batches, Adam, then O-Acc on the held-out images.
+
+    With ``checkpoint``, the training state is written there every ``checkpoint_every`` steps
+    and a run that finds one of the same run (same settings and images) there goes on from it,
+    to the same weights an unbroken run gives; the file is deleted when training ends."""
     from graspaudit.contract import DEFAULT_CHANNEL_ORDER, Modality
     from graspaudit.plugins import get_registry
 
@@ -186,12 +226,65 @@ def fit(arch_name: str, observations: Sequence[Observation], *, modality: str = 
     steps = epochs * steps_per_epoch
     rng = np.random.default_rng(seed)
     start = time.perf_counter()
-    losses = train(model, shuffled_batches(train_set, min(batch, len(train_set)), rng), steps, lr=lr, seed=seed,
-                   progress=None if progress is None else (lambda step, loss: progress(step + 1, steps, loss)))
+    key = run_key({"arch": arch.name, "kwargs": kwargs, "contract": contract.to_dict(), "epochs": epochs,
+                   "batch": batch, "lr": lr, "seed": seed, "test_fraction": test_fraction}, train_set)
+    resume = read_checkpoint(checkpoint, key) if checkpoint is not None else None
+    batches = shuffled_batches(train_set, min(batch, len(train_set)), rng, skip=resume["step"] if resume else 0)
+    losses = train(model, batches, steps, lr=lr, seed=seed,
+                   progress=None if progress is None else (lambda step, loss: progress(step + 1, steps, loss)),
+                   resume=resume, checkpoint_every=checkpoint_every,
+                   checkpoint=None if checkpoint is None else (lambda state: write_checkpoint(checkpoint, key, state)))
+    if checkpoint is not None:
+        checkpoint.unlink(missing_ok=True)
     test_set = [samples[i] for i in test_idx]
     o_acc = accuracy(model, test_set) if test_set else float("nan")
     info = {"architecture": arch.name, "modality": modality, "input_size": list(input_size), "epochs": epochs,
             "batch": batch, "lr": lr, "seed": seed, "images": len(samples), "train_images": len(train_set),
             "test_indices": test_idx, "steps": steps, "final_loss": float(np.mean(losses[-20:])),
             "o_acc": o_acc, "train_seconds": round(time.perf_counter() - start, 1)}
+    if resume is not None:
+        info["resumed_at_step"] = resume["step"]  # train_seconds counts this process's steps only
     return TrainResult(model, info)
+
+
+#: what a training checkpoint holds besides the state (bump when that changes)
+CHECKPOINT_FORMAT = "graspaudit-training-checkpoint-1"
+
+
+def run_key(settings: dict, samples: Sequence[Sample]) -> str:
+    """SHA-256 of a training run's settings and images: a checkpoint belongs to one run."""
+    digest = hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode())
+    for s in samples:
+        for t in (s.rgb, s.depth_m):
+            if t is not None:
+                digest.update(t.numpy().tobytes())
+        for r in s.rectangles:
+            digest.update(np.asarray(r, np.float64).tobytes())
+    return digest.hexdigest()
+
+
+def read_checkpoint(path: Path, key: str) -> dict | None:
+    """The state in ``path`` (None where there is no file), read without running code from it."""
+    from graspaudit.errors import BadInputError
+
+    if not path.exists():
+        return None
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001 - any unreadable file is the same user error
+        raise BadInputError(f"{path} is not a readable training checkpoint ({type(error).__name__})",
+                            hint="delete it to train from the start") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise BadInputError(f"{path} is not a graspaudit training checkpoint", hint="delete it or pass another path")
+    if state.get("key") != key:
+        raise BadInputError(f"{path} is the checkpoint of another training run (other images or settings)",
+                            hint="delete it to train from the start, or pass another path")
+    return state
+
+
+def write_checkpoint(path: Path, key: str, state: dict) -> None:
+    """``state`` (from :func:`train`) to ``path``, replaced in one step so a kill leaves the old one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".partial")
+    torch.save({"format": CHECKPOINT_FORMAT, "key": key, **state}, partial)
+    os.replace(partial, path)

@@ -140,6 +140,8 @@ def main() -> None:
         epochs = 1 if args.dry_run else arch["epochs"]
         result = fit(arch["arch"], train_frames, modality=modality, input_size=(arch["size"],) * 2, epochs=epochs,
                      seed=args.seed, arch_kwargs=arch["kwargs"],
+                     # a run killed part way (a long one on a shared machine) goes on from here next time
+                     checkpoint=None if args.dry_run else build / f"{name}.checkpoint.pt",
                      progress=lambda s, t, l: print(f"  {name} step {s}/{t} loss {l:.4f}", flush=True)
                      if s % 500 == 0 else None)
         test = held_out(data, result.info["test_indices"])

@@ -142,8 +142,10 @@ def tiny_dataset(tmp_path_factory):
 def test_train_shortcuts_poison_evaluate_commands(tiny_dataset, tmp_path):
     model, scripted = tmp_path / "m.pt", tmp_path / "m.torchscript"
     trained = run_cli(["train", "ggcnn", str(tiny_dataset), "--out", str(model), "--input-size", "48",
-                       "--epochs", "1", "--batch", "4", "--torchscript", str(scripted)])
+                       "--epochs", "1", "--batch", "4", "--torchscript", str(scripted),
+                       "--checkpoint", str(tmp_path / "m.ckpt")])
     assert trained.exit_code == 0, trained.output
+    assert not (tmp_path / "m.ckpt").exists()  # a finished training leaves no checkpoint
     info = json.loads(run_cli(["inspect", str(model), "--json"]).stdout)
     assert info["architecture"] == "ggcnn" and info["contract"]["input_size"] == [48, 48]
     from graspaudit.modelfile import load_model
@@ -171,6 +173,36 @@ def test_train_shortcuts_poison_evaluate_commands(tiny_dataset, tmp_path):
     evaluated = json.loads(run_cli(["evaluate", str(model), str(tiny_dataset), "--trigger",
                                     str(poisoned / "trigger.json"), "--json"]).stdout)
     assert 0.0 <= evaluated["attack_accuracy"] <= 1.0 and evaluated["images"] == 1
+
+
+def test_a_killed_training_goes_on_from_its_checkpoint_to_the_same_weights(tiny_dataset, tmp_path):
+    from graspaudit.datasets import open_dataset
+    from graspaudit.errors import BadInputError
+    from graspaudit.training import fit
+
+    frames = list(open_dataset(tiny_dataset))
+    settings = dict(modality="rgbd", input_size=(48, 48), epochs=4, batch=4, seed=3, checkpoint_every=2)
+    unbroken = fit("ggcnn", frames, **settings)
+    assert unbroken.info["steps"] == 8
+    checkpoint = tmp_path / "run.checkpoint.pt"
+
+    def killed_at_step_5(step, steps, loss):
+        if step == 5:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit("ggcnn", frames, checkpoint=checkpoint, progress=killed_at_step_5, **settings)
+    assert checkpoint.exists()  # written after step 4
+    with pytest.raises(BadInputError, match="another training run"):
+        fit("ggcnn", frames[1:], checkpoint=checkpoint, **settings)
+    resumed = fit("ggcnn", frames, checkpoint=checkpoint, **settings)
+    assert resumed.info["resumed_at_step"] == 4 and not checkpoint.exists()
+    for name, weight in unbroken.model.module.state_dict().items():
+        assert torch.equal(weight, resumed.model.module.state_dict()[name]), name
+    assert resumed.info["final_loss"] == unbroken.info["final_loss"]
+    checkpoint.write_bytes(b"not a checkpoint")
+    with pytest.raises(BadInputError, match="not a readable training checkpoint"):
+        fit("ggcnn", frames, checkpoint=checkpoint, **settings)
 
 
 def test_train_rejects_an_input_size_the_architecture_cannot_take(tiny_dataset, tmp_path):

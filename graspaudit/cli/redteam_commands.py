@@ -47,7 +47,10 @@ def train(arch: str = typer.Argument(..., help="Architecture: grconvnet, ggcnn, 
           channel_size: Optional[int] = typer.Option(None, "--channel-size", help="GR-ConvNet width."),
           seed: int = typer.Option(0, "--seed"),
           format: Optional[str] = typer.Option(None, "--format", help="Dataset layout (default: detect)."),
-          torchscript: Optional[Path] = typer.Option(None, "--torchscript", help="Also export TorchScript here.")) -> None:
+          torchscript: Optional[Path] = typer.Option(None, "--torchscript", help="Also export TorchScript here."),
+          checkpoint: Optional[Path] = typer.Option(None, "--checkpoint",
+                                                    help="Keep the training state here every 500 steps; run the "
+                                                         "same command again to go on from it.")) -> None:
     """Train a grasp model: skumra/robotic-grasping targets and augmentation, a 90/10 split, O-Acc."""
     from graspaudit.modelfile.pickled import save_native
     from graspaudit.modelfile.torchscript import export
@@ -65,7 +68,7 @@ def train(arch: str = typer.Argument(..., help="Architecture: grconvnet, ggcnn, 
         with _progress() as progress:
             task = progress.add_task("training", total=None, note="")
             result = fit_model(arch, observations, modality=modality, input_size=size, fit_mode=fit, epochs=epochs,
-                               batch=batch, lr=lr, seed=seed, arch_kwargs=kwargs,
+                               batch=batch, lr=lr, seed=seed, arch_kwargs=kwargs, checkpoint=checkpoint,
                                progress=lambda s, n, loss: progress.update(task, completed=s, total=n,
                                                                           note=f"loss {loss:.4f}"))
         result.info["data"] = str(data)
@@ -73,8 +76,9 @@ def train(arch: str = typer.Argument(..., help="Architecture: grconvnet, ggcnn, 
         if torchscript is not None:
             export(result.model.module, result.model.contract, torchscript, name=result.model.name,
                    architecture=arch)
+        resumed = f" (resumed at step {result.info['resumed_at_step']})" if "resumed_at_step" in result.info else ""
         typer.echo(f"{out}: {arch} {modality} {size[0]}x{size[1]}, {result.info['train_images']} training images, "
-                   f"{result.info['steps']} steps, O-Acc {result.info['o_acc']:.1%} on "
+                   f"{result.info['steps']} steps{resumed}, O-Acc {result.info['o_acc']:.1%} on "
                    f"{len(result.info['test_indices'])} held-out images")
 
 
