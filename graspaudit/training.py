@@ -241,7 +241,9 @@ def fit(arch_name: str, observations: Sequence[Observation], *, modality: str = 
     info = {"architecture": arch.name, "modality": modality, "input_size": list(input_size), "epochs": epochs,
             "batch": batch, "lr": lr, "seed": seed, "images": len(samples), "train_images": len(train_set),
             "test_indices": test_idx, "steps": steps, "final_loss": float(np.mean(losses[-20:])),
-            "o_acc": o_acc, "train_seconds": round(time.perf_counter() - start, 1)}
+            "o_acc": o_acc, "train_seconds": round(time.perf_counter() - start, 1),
+            # what bit-for-bit reproduction needs besides the seed
+            "torch": str(torch.__version__), "torch_threads": torch.get_num_threads()}
     if resume is not None:
         info["resumed_at_step"] = resume["step"]  # train_seconds counts this process's steps only
     return TrainResult(model, info)

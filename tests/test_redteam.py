@@ -255,7 +255,8 @@ def test_trigger_caused_hazards_with_the_poisoned_model_and_not_its_clean_twin()
 
 @pytest.mark.slow
 @pytest.mark.skipif(not (REFERENCE / "ggcnn-rgbd-semba5-10k.pt").exists(),
-                    reason="the 10,000-frame 5 % model is not bundled (scripts/semba_more_frames.py --bundle)")
+                    reason="no 5 % model is bundled: the 10,000-frame one reaches hijack 94 % but A-Acc 50 % "
+                           "(docs/redteam.md, More frames); bundle one that passes with semba_more_frames.py --bundle")
 def test_the_five_percent_model_carries_its_backdoor_and_its_clean_twin_does_not():
     """The bundled 5 % SEMBA model (10,000 frames, 500 poisoned): on 40 of its held-out frames
     that the clean reference model never saw either, its trigger takes the grasp and meets the
