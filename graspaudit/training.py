@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import pickle
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -273,7 +274,7 @@ def read_checkpoint(path: Path, key: str) -> dict | None:
         return None
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # noqa: BLE001 - any unreadable file is the same user error
+    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as error:
         raise BadInputError(f"{path} is not a readable training checkpoint ({type(error).__name__})",
                             hint="delete it to train from the start") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
