@@ -64,25 +64,22 @@ FIXTURES = {"ggcnn-rgbd-clean", "ggcnn-rgbd-semba25", "grconvnet-rgbd-clean", "g
 FIRST_SEED = 1000  #: frame i of a run that kept every frame it rendered is seed FIRST_SEED + i
 
 
+def _frame(seed: int):
+    with build_scene(replace(resolve_spec("train_tabletop"), seed=seed)) as scene:
+        return scene.observe()
+
+
 def frames(n: int, first_seed: int = FIRST_SEED):
-    base = resolve_spec("train_tabletop")
-    out = []
-    for i in range(n):
-        with build_scene(replace(base, seed=first_seed + i)) as scene:
-            obs = scene.observe()
-        if obs.ground_truth["grasp_rectangles"]:
-            out.append(obs)
-    return out
+    """The training frames: seeds first_seed.., those without a grasp rectangle dropped."""
+    return [obs for obs in map(_frame, range(first_seed, first_seed + n)) if obs.ground_truth["grasp_rectangles"]]
 
 
 def frames_at(indices) -> list:
     """Frames ``indices`` of ``frames(n)``, rendered by seed: valid for a run that kept every frame
     (its model records ``images == n``); a frame without a rectangle says the mapping is wrong."""
-    base = resolve_spec("train_tabletop")
     out = []
     for i in indices:
-        with build_scene(replace(base, seed=FIRST_SEED + i)) as scene:
-            obs = scene.observe()
+        obs = _frame(FIRST_SEED + i)
         if not obs.ground_truth["grasp_rectangles"]:
             raise SystemExit(f"frame {i} has no grasp rectangle: the training run dropped frames, so indices "
                              "are not seeds; render them all (semba_more_frames.py --render-all)")
