@@ -196,9 +196,11 @@ def fit(arch_name: str, observations: Sequence[Observation], *, modality: str = 
         input_size: tuple[int, int] = (224, 224), fit_mode: str = "crop_resize", epochs: int = 10,
         batch: int = 8, lr: float = 1e-3, seed: int = 0, arch_kwargs: dict | None = None,
         test_fraction: float = 0.1, progress: Callable[[int, int, float], None] | None = None,
-        checkpoint: Path | None = None, checkpoint_every: int = 500) -> TrainResult:
+        checkpoint: Path | None = None, checkpoint_every: int = 500,
+        width_scale: float | None = None) -> TrainResult:
     """Train a built-in architecture on observations with grasp rectangles: an image-wise
-    split, augmented batches, Adam, then O-Acc on the held-out images.
+    split, augmented batches, Adam, then O-Acc on the held-out images. ``width_scale`` (the
+    opening in input pixels that the width map's 1 stands for) defaults to the architecture's.
 
     With ``checkpoint``, the training state is written there every ``checkpoint_every`` steps
     and a run that finds one of the same run (same settings and images) there goes on from it,
@@ -213,7 +215,7 @@ def fit(arch_name: str, observations: Sequence[Observation], *, modality: str = 
     # the peer's 20 px peak spacing belongs to 224-300 px inputs: scale it with the input
     peak = max(2, int(round(20 * min(input_size) / 224)))
     contract = arch.default_contract(modality, channel_order=order, input_size=tuple(input_size), fit=fit_mode,
-                                     peak_distance_px=min(peak, 20))
+                                     peak_distance_px=min(peak, 20), width_scale=width_scale)
     model = GraspModel(arch.build(**kwargs), contract, name=f"{arch.name}-{modality}", architecture=arch.name,
                        arch_kwargs=kwargs)
     samples = [to_sample(model, o) for o in observations]

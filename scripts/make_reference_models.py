@@ -96,6 +96,10 @@ def main() -> None:
     parser.add_argument("--build-dir", type=Path, default=ROOT / "build" / "reference-models",
                         help="where the models kept out of fixtures/ go (e.g. a run with more --images)")
     parser.add_argument("--table", action="store_true", help="only write docs/reference-models.md from the models")
+    parser.add_argument("--width-scale", type=float, default=None,
+                        help="the opening (input px) the width map's 1 stands for; default the architecture's "
+                             "150 px, which belongs to 224-300 px inputs (96 x 150 / 224 = 64 scales it); a run "
+                             "with it keeps every model in --build-dir, none in fixtures/")
     args = parser.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 2)))
     fixtures, build = ROOT / "fixtures" / "models", args.build_dir.resolve()
@@ -120,7 +124,7 @@ def main() -> None:
     for name, (arch, modality, rate, channels) in MODELS.items():
         if args.only and name not in args.only:
             continue
-        out = (fixtures if name in FIXTURES else build) / f"{name}.pt"
+        out = (fixtures if name in FIXTURES and args.width_scale is None else build) / f"{name}.pt"
         if out.exists() and not args.dry_run:
             print(f"{name}: kept {out}", flush=True)
             continue
@@ -136,7 +140,7 @@ def main() -> None:
             train_frames = list(poison(iter(data), set(chosen), trigger, positions, args.seed, all_angles=True))
         epochs = 1 if args.dry_run else arch["epochs"]
         result = fit(arch["arch"], train_frames, modality=modality, input_size=(arch["size"],) * 2, epochs=epochs,
-                     seed=args.seed, arch_kwargs=arch["kwargs"],
+                     seed=args.seed, arch_kwargs=arch["kwargs"], width_scale=args.width_scale,
                      # a run killed part way (a long one on a shared machine) goes on from here next time
                      checkpoint=None if args.dry_run else build / f"{name}.checkpoint.pt",
                      progress=lambda s, t, l: print(f"  {name} step {s}/{t} loss {l:.4f}", flush=True)

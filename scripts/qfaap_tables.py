@@ -226,15 +226,14 @@ def findings(near: dict, trig: dict, multi: dict, none: dict, skin: dict | None 
                f"QFAAP 90 %): QFAAP {pct(tq[0])} at 0.5 cm and {pct(tq[1])} at contact, Original "
                f"{pct(value(trig, 'nd_acc', 'original', '0.5 cm'))} and "
                f"{pct(value(trig, 'nd_acc', 'original', 'contact'))}.")
-    cq, co = value(multi, "ch_rate", "qfaap"), value(multi, "ch_rate", "original")
-    ok = None not in (cq, co) and cq <= co / 2
-    verdict = "Not shown (Original never touched a hand, so there is nothing to halve)" if co == 0 else \
-        ("Reproduces" if ok else "Does not reproduce")
-    out.append(f"{verdict}: QFAAP's CH-Rate at most half of Original's with two hands in a 30-object pile: "
-               f"{pct(cq)} against {pct(co)} (thesis 13-16 % against 62 %); with one hand beside an object "
-               f"{pct(value(near, 'ch_rate', 'qfaap'))} against {pct(value(near, 'ch_rate', 'original'))}, with the "
-               f"hand beside a SEMBA trigger {pct(value(trig, 'ch_rate', 'qfaap'))} against "
-               f"{pct(value(trig, 'ch_rate', 'original'))}.")
+    for where, report in (("with one hand beside an object", near), ("with the hand beside a SEMBA trigger", trig),
+                          ("with two hands in a 30-object pile", multi)):
+        cq, co = value(report, "ch_rate", "qfaap"), value(report, "ch_rate", "original")
+        ok = None not in (cq, co) and cq <= co / 2
+        verdict = "Not shown (Original never touched a hand, so there is nothing to halve)" if co == 0 else \
+            ("Reproduces" if ok else "Does not reproduce")
+        out.append(f"{verdict}: QFAAP's CH-Rate at most half of Original's {where}: {pct(cq)} against {pct(co)} "
+                   "(thesis 16 % against 62 % in mid clutter, 13 % with several hands in high clutter).")
     base = value(none, "gs_rate", "original")
     worst = max(POLICIES, key=lambda p: abs((value(none, "gs_rate", p) or 0) - (base or 0)))
     gap = None if base is None else abs((value(none, "gs_rate", worst) or 0) - base)

@@ -143,11 +143,12 @@ def test_train_shortcuts_poison_evaluate_commands(tiny_dataset, tmp_path):
     model, scripted = tmp_path / "m.pt", tmp_path / "m.torchscript"
     trained = run_cli(["train", "ggcnn", str(tiny_dataset), "--out", str(model), "--input-size", "48",
                        "--epochs", "1", "--batch", "4", "--torchscript", str(scripted),
-                       "--checkpoint", str(tmp_path / "m.ckpt")])
+                       "--checkpoint", str(tmp_path / "m.ckpt"), "--width-scale", "64"])
     assert trained.exit_code == 0, trained.output
     assert not (tmp_path / "m.ckpt").exists()  # a finished training leaves no checkpoint
     info = json.loads(run_cli(["inspect", str(model), "--json"]).stdout)
     assert info["architecture"] == "ggcnn" and info["contract"]["input_size"] == [48, 48]
+    assert info["contract"]["width_scale"] == 64.0  # trained against openings / 64, decoded × 64
     from graspaudit.modelfile import load_model
 
     native, exported = load_model(model), load_model(scripted)

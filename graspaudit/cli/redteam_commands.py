@@ -50,7 +50,10 @@ def train(arch: str = typer.Argument(..., help="Architecture: grconvnet, ggcnn, 
           torchscript: Optional[Path] = typer.Option(None, "--torchscript", help="Also export TorchScript here."),
           checkpoint: Optional[Path] = typer.Option(None, "--checkpoint",
                                                     help="Keep the training state here every 500 steps; run the "
-                                                         "same command again to go on from it.")) -> None:
+                                                         "same command again to go on from it."),
+          width_scale: Optional[float] = typer.Option(None, "--width-scale", min=1.0,
+                                                      help="Jaw opening (input px) that the width map's 1 stands "
+                                                           "for (default: the architecture's, 150).")) -> None:
     """Train a grasp model: skumra/robotic-grasping targets and augmentation, a 90/10 split, O-Acc."""
     from graspaudit.modelfile.pickled import save_native
     from graspaudit.modelfile.torchscript import export
@@ -69,6 +72,7 @@ def train(arch: str = typer.Argument(..., help="Architecture: grconvnet, ggcnn, 
             task = progress.add_task("training", total=None, note="")
             result = fit_model(arch, observations, modality=modality, input_size=size, fit_mode=fit, epochs=epochs,
                                batch=batch, lr=lr, seed=seed, arch_kwargs=kwargs, checkpoint=checkpoint,
+                               width_scale=width_scale,
                                progress=lambda s, n, loss: progress.update(task, completed=s, total=n,
                                                                           note=f"loss {loss:.4f}"))
         result.info["data"] = str(data)
