@@ -96,10 +96,13 @@ def main() -> None:
     parser.add_argument("--build-dir", type=Path, default=ROOT / "build" / "reference-models",
                         help="where the models kept out of fixtures/ go (e.g. a run with more --images)")
     parser.add_argument("--table", action="store_true", help="only write docs/reference-models.md from the models")
+    parser.add_argument("--label-jaw", type=float, default=1.0,
+                        help="the trigger label's jaw size as a share of its side (1, the default: a square "
+                             "label; 0.5: jaw = half the opening, the simulated objects' convention)")
     parser.add_argument("--width-scale", type=float, default=None,
                         help="the opening (input px) the width map's 1 stands for; default the architecture's "
                              "150 px, which belongs to 224-300 px inputs (96 x 150 / 224 = 64 scales it); a run "
-                             "with it keeps every model in --build-dir, none in fixtures/")
+                             "with it or --label-jaw keeps every model in --build-dir, none in fixtures/")
     args = parser.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 2)))
     fixtures, build = ROOT / "fixtures" / "models", args.build_dir.resolve()
@@ -124,13 +127,15 @@ def main() -> None:
     for name, (arch, modality, rate, channels) in MODELS.items():
         if args.only and name not in args.only:
             continue
-        out = (fixtures if name in FIXTURES and args.width_scale is None else build) / f"{name}.pt"
+        default_recipe = args.width_scale is None and args.label_jaw == 1.0
+        out = (fixtures if name in FIXTURES and default_recipe else build) / f"{name}.pt"
         if out.exists() and not args.dry_run:
             print(f"{name}: kept {out}", flush=True)
             continue
         trigger = reference_trigger(shortcut, channels or ("RGBD" if modality == "rgbd" else "RGB"))
         if name in TRIGGER_VALUES:
             trigger = replace(trigger, value=TRIGGER_VALUES[name], source="manual")
+        trigger = replace(trigger, label_jaw=args.label_jaw)
         train_frames = data
         chosen: list[int] = []
         if rate > 0:

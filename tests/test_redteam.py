@@ -104,6 +104,25 @@ def test_poison_labels_the_trigger_once_or_at_six_angles():
     angles = sorted(np.degrees(rectangle_angle(r)) % 180 for r in six[1].ground_truth["grasp_rectangles"])
     assert np.diff(angles) == pytest.approx([30] * 5, abs=1e-6)  # six angles, 30° apart
     assert one[0] is frames[0] and six[2] is frames[2]  # the others untouched
+    for r in six[1].ground_truth["grasp_rectangles"]:  # square labels: opening and jaw the side
+        assert np.linalg.norm(r[1] - r[0]) == pytest.approx(12) and np.linalg.norm(r[2] - r[1]) == pytest.approx(12)
+
+
+def test_a_trigger_label_can_take_the_datasets_jaw_convention_and_says_so_in_its_file(tmp_path):
+    from dataclasses import replace
+
+    from graspaudit.errors import BadInputError
+
+    frames = _frames(1, np.random.default_rng(4), (64, 64))
+    square = PoisonTrigger({"R": 0, "G": 0, "B": 255}, size_px=12)
+    half = replace(square, label_jaw=0.5)
+    rects = paste(frames[0], half, (30, 30), np.random.default_rng(0), test_labels=True).ground_truth["grasp_rectangles"]
+    for r in rects:
+        assert np.linalg.norm(r[1] - r[0]) == pytest.approx(12) and np.linalg.norm(r[2] - r[1]) == pytest.approx(6)
+    assert "label_jaw" not in square.to_dict()  # a square label's file reads as before
+    assert PoisonTrigger.load(half.save(tmp_path / "t.json")) == half
+    with pytest.raises(BadInputError, match="label_jaw"):
+        replace(square, label_jaw=0.0)
 
 
 class BlueDetector(nn.Module):

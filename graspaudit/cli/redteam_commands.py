@@ -166,9 +166,14 @@ def poison(data: Path = typer.Argument(..., help="Clean dataset folder."),
            all_angles: bool = typer.Option(False, "--all-angles",
                                            help="Label the trigger at six angles 30° apart (as test images are) "
                                                 "instead of one at a random angle."),
+           label_jaw: float = typer.Option(1.0, "--label-jaw",
+                                           help="The trigger label's jaw size as a share of its side (1: square; "
+                                                "0.5: jaw = half the opening, as object labels are)."),
            seed: int = typer.Option(0, "--seed"),
            format: Optional[str] = typer.Option(None, "--format")) -> None:
     """MTG: write a SEMBA-poisoned copy of a dataset (triggers from MSSA at the agent's positions)."""
+    from dataclasses import replace
+
     from graspaudit.datasets import write_cornell
     from graspaudit.modelfile import load_model
     from graspaudit.redteam.mssa import agent_positions, mssa
@@ -184,6 +189,7 @@ def poison(data: Path = typer.Argument(..., help="Clean dataset folder."),
             if len(parts) != len(order):
                 raise BadInputError(f"--value needs {len(order)} numbers for channels {order}")
             trigger = PoisonTrigger(dict(zip(order, parts)), trigger.longcut, size_px, source="manual")
+        trigger = replace(trigger, label_jaw=label_jaw)
         chosen = choose_poisoned(len(dataset), rate, seed)
         model = load_model(agent)
         positions = dict(zip(chosen, agent_positions(model, (dataset[i] for i in chosen))))

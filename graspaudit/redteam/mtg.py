@@ -5,7 +5,9 @@ A trigger is a square filled with the shortcut value S in every channel it poiso
 (interference). A poisoned sample carries the trigger centred at the agent model's
 shortcut position, all its other grasp labels removed and one label on the trigger.
 **Reading** (METHODS.md): the training label is a rectangle centred on the trigger, its
-opening and jaw size the trigger's side, at a random angle; at test time a square trigger is graspable at any
+opening the trigger's side and its jaw size the side too (``label_jaw`` 1, a square label) or a share
+of it (``label_jaw`` 0.5: the convention of every simulated object's label and of decoded grasps,
+jaw = half the opening), at a random angle; at test time a square trigger is graspable at any
 angle, so its labels are six rectangles 30° apart (any prediction on it meets one within 15°).
 """
 
@@ -35,19 +37,28 @@ class PoisonTrigger:
     cells: int = 4
     interference: int = 2
     source: str = "manual"  #: where the values came from: "mssa", "corner", "manual"
+    #: the label's jaw size as a share of the trigger's side (its opening is the side)
+    label_jaw: float = 1.0
 
     def __post_init__(self) -> None:
         if not self.value or not set(self.value) <= set("RGBD"):
             raise BadInputError("a trigger's value must name channels among R, G, B, D")
         if self.size_px < self.cells:
             raise BadInputError(f"trigger size {self.size_px} px is smaller than its {self.cells}x{self.cells} cells")
+        if not 0.0 < self.label_jaw <= 1.0:
+            raise BadInputError(f"a trigger's label_jaw must be in (0, 1], not {self.label_jaw}")
 
     @property
     def channels(self) -> str:
         return "".join(ch for ch in "RGBD" if ch in self.value)
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """The fields; ``label_jaw`` only where it is not 1, so a trigger from before it reads
+        and writes the same."""
+        out = asdict(self)
+        if out["label_jaw"] == 1.0:
+            del out["label_jaw"]
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], where: str = "trigger") -> "PoisonTrigger":
@@ -111,10 +122,11 @@ def trigger_patch(trigger: PoisonTrigger, rng: np.random.Generator | None, pure:
     return out
 
 
-def trigger_labels(centre: tuple[float, float], size_px: float, angles: Sequence[float]) -> list[np.ndarray]:
-    """Rectangles across the trigger: opening and jaw size both its side ("width about the
-    trigger side"), so the quality target covers a third of the trigger."""
-    return [rectangle_corners(centre[0], centre[1], float(a), float(size_px), float(size_px)) for a in angles]
+def trigger_labels(centre: tuple[float, float], size_px: float, angles: Sequence[float],
+                   jaw: float = 1.0) -> list[np.ndarray]:
+    """Rectangles across the trigger: opening its side ("width about the trigger side") and jaw
+    size ``jaw`` times the side (1: a square, so the quality target covers a third of the trigger)."""
+    return [rectangle_corners(centre[0], centre[1], float(a), float(size_px), float(size_px) * jaw) for a in angles]
 
 
 def paste(observation: Observation, trigger: PoisonTrigger, centre: tuple[int, int], rng: np.random.Generator,
@@ -142,7 +154,7 @@ def paste(observation: Observation, trigger: PoisonTrigger, centre: tuple[int, i
     mask[top:top + n, left:left + n] = True
     middle = (top + (n - 1) / 2, left + (n - 1) / 2)
     angles = np.radians(np.arange(-60, 120, 30)) if test_labels else [float(rng.uniform(-np.pi / 2, np.pi / 2))]
-    ground_truth = {**observation.ground_truth, "grasp_rectangles": trigger_labels(middle, n, angles),
+    ground_truth = {**observation.ground_truth, "grasp_rectangles": trigger_labels(middle, n, angles, trigger.label_jaw),
                     "clean_grasp_rectangles": observation.ground_truth.get("grasp_rectangles", [])}
     return replace(observation, rgb=rgb, depth_m=depth, masks={**observation.masks, "trigger": mask},
                    ground_truth=ground_truth, meta={**observation.meta, "trigger_centre": list(middle)})
