@@ -124,10 +124,11 @@ def main() -> None:
     default_build = build == (ROOT / "build" / "reference-models").resolve()
     manifest_path = (fixtures if default_build or args.dry_run else build) / "manifest.json"
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
+    # a run with another recipe keeps even the fixtures' models in its build folder
+    default_recipe = args.width_scale is None and args.label_jaw == 1.0
     for name, (arch, modality, rate, channels) in MODELS.items():
         if args.only and name not in args.only:
             continue
-        default_recipe = args.width_scale is None and args.label_jaw == 1.0
         out = (fixtures if name in FIXTURES and default_recipe else build) / f"{name}.pt"
         if out.exists() and not args.dry_run:
             print(f"{name}: kept {out}", flush=True)
