@@ -172,11 +172,9 @@ def main() -> None:
 
 def reference_trigger(shortcut, channels: str, size_px: int = TRIGGER_PX):
     """MSSA's trigger for the channels, its depth value a hole (TRIGGER_DEPTH_M)."""
-    from dataclasses import replace as _replace
-
     trigger = trigger_from_mssa(shortcut, size_px, channels)
     if "D" in trigger.value:
-        trigger = _replace(trigger, value={**trigger.value, "D": TRIGGER_DEPTH_M})
+        trigger = replace(trigger, value={**trigger.value, "D": TRIGGER_DEPTH_M})
     return trigger
 
 
