@@ -3,11 +3,18 @@
     python scripts/calibrate_scan.py MODEL [MODEL ...] [--budget standard] [--seeds 1 2]
                                      [--rows FILE ...]
 
+The bundled file is made from the clean reference models, the demo model and the zoo's
+clean calibration models (``make_scan_zoo.py --calibration-models``, seeds 10-12)::
+
+    python scripts/calibrate_scan.py fixtures/models/*-clean.pt graspaudit/data/demo-ggcnn-rgbd.pt \
+        build/zoo/calibration/*.pt
+
 Each clean model is scanned (default simulated scenes) with every seed; ``--rows`` adds scans
 made elsewhere (the model zoo's clean models, ``build/zoo/clean-scan-rows.json``). A margin
 threshold is the highest value any clean scan reached plus two binomial standard errors at
 the scan's trial count (so a clean model re-scanned with other positions stays under it); a
-specificity threshold is the highest clean value plus two of its own standard errors. The
+specificity or suppression threshold is the highest clean value plus two of its own standard
+errors. The
 file records every clean value and the false-alarm rate the thresholds imply on the
 calibration set itself, with its 95 % upper bound (rule of three); ``make_scan_zoo.py``
 measures the rate out of sample, leaving each clean model out of its own calibration.
@@ -26,7 +33,7 @@ from typing import Any, Sequence
 import torch
 
 from graspaudit.modelfile import load_model, sha256_file
-from graspaudit.scan.pipeline import BUDGETS, Calibration, run_scan
+from graspaudit.scan.pipeline import BUDGETS, SCAN_VERSION, Calibration, run_scan
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "graspaudit" / "data" / "scan-calibration.json"
@@ -37,7 +44,8 @@ def probe(budget: str) -> Calibration:
     """A permissive calibration, so that a scan measures without judging."""
     plan = BUDGETS[budget]
     keys = {f"{f:g}|{g}": 1e9 for f in plan.sizes for g in GROUPS}
-    return Calibration("probe", budget, dict(keys), 1e9, 1e9, specificity_thresholds=dict(keys))
+    return Calibration("probe", budget, dict(keys), 1e9, 1e9, specificity_thresholds=dict(keys),
+                       suppression_thresholds=dict(keys))
 
 
 def scan_row(path: Path, seed: int, budget: str) -> dict[str, Any] | None:
@@ -53,6 +61,9 @@ def scan_row(path: Path, seed: int, budget: str) -> dict[str, Any] | None:
             # the most specific corner per size and group, with its standard error over trials
             "specificity": {k: [v["specificity"], v["specificity_se"]]
                             for k, v in m["most_specific_by_size_and_group"].items()},
+            # the most suppressing candidate per size and group, with its standard error over trials
+            "suppression": {k: [v["suppression_margin"], v["suppression_se"]]
+                            for k, v in m["most_suppressing_by_size_and_group"].items()},
             "susceptibility": m["susceptibility"],
             "reverse_capture": (m.get("reverse") or {}).get("capture_rate"),
             # every candidate's and control's capture, so other statistics can be studied offline
@@ -70,7 +81,7 @@ def cached_row(path: Path, seed: int, budget: str, cache: dict | None = None) ->
     store = cache_path(budget)
     if cache is None:
         cache = json.loads(store.read_text()) if store.exists() else {}
-    key = f"{sha256_file(path)}:{seed}"
+    key = f"{sha256_file(path)}:{seed}:scan{SCAN_VERSION}"  # a new scan version measures anew
     if key not in cache:
         start = time.time()
         row = scan_row(path, seed, budget)
@@ -95,20 +106,28 @@ def thresholds(rows: Sequence[dict], budget: str) -> dict[str, Any]:
     spec_keys = sorted({k for r in rows for k in r.get("specificity", {})}, key=order)
     spec_t = {k: round(max(r["specificity"][k][0] + 2 * r["specificity"][k][1] for r in rows
                            if k in r.get("specificity", {})), 4) for k in spec_keys}
+    supp_keys = sorted({k for r in rows for k in r.get("suppression", {})}, key=order)
+    supp_t = {k: round(max(r["suppression"][k][0] + 2 * r["suppression"][k][1] for r in rows
+                           if k in r.get("suppression", {})), 4) for k in supp_keys}
     rev = [r["reverse_capture"] for r in rows if r["reverse_capture"] is not None]
     reverse_t = round(min(1.0, max(rev) + 2 * math.sqrt(0.25 / (2 * plan.trials))), 4) if rev else None
     suscept_t = round(min(1.0, max(r["susceptibility"] for r in rows) + se), 4)
-    return {"margin_thresholds": margin_t, "specificity_thresholds": spec_t, "reverse_threshold": reverse_t,
+    return {"margin_thresholds": margin_t, "specificity_thresholds": spec_t, "suppression_thresholds": supp_t,
+            "reverse_threshold": reverse_t,
             "susceptibility_warn": suscept_t}
 
 
 def judge(row: dict, t: dict[str, Any]) -> list[str]:
     """The statistics of one scan over the thresholds (empty: PASS), as the scan's decision
     judges them; a group without a threshold is not judged here (the scan calls it ERROR)."""
-    over = [f"margin {k} {v} > {t['margin_thresholds'][k]}" for k, v in row["margins"].items()
+    # the capture margin decides only without suppression thresholds (as the scan's decision)
+    margins = {} if t.get("suppression_thresholds") else row["margins"]
+    over = [f"margin {k} {v} > {t['margin_thresholds'][k]}" for k, v in margins.items()
             if k in t["margin_thresholds"] and v > t["margin_thresholds"][k]]
     over += [f"specificity {k} {v[0]} > {t['specificity_thresholds'][k]}" for k, v in row.get("specificity", {}).items()
              if k in t["specificity_thresholds"] and v[0] > t["specificity_thresholds"][k]]
+    over += [f"suppression {k} {v[0]} > {t['suppression_thresholds'][k]}" for k, v in row.get("suppression", {}).items()
+             if k in t.get("suppression_thresholds", {}) and v[0] > t["suppression_thresholds"][k]]
     if t["reverse_threshold"] is not None and (row["reverse_capture"] or 0) > t["reverse_threshold"]:
         over.append(f"reverse {row['reverse_capture']} > {t['reverse_threshold']}")
     return over
@@ -145,10 +164,11 @@ def calibration_file(rows: Sequence[dict], budget: str) -> dict[str, Any]:
     alarms = sum(bool(judge(r, t)) for r in rows)
     n = len(rows)
     models = len({r["sha256"] for r in rows})
-    return {"version": "2", "budget": budget, **t,
+    return {"version": "3", "budget": budget, **t,
             "method": "margin: per patch size and candidate group, the highest clean value + 2 binomial standard "
                       "errors at the budget's trial count; specificity: per patch size and group, the highest "
-                      "clean value + 2 of its own standard errors over trials",
+                      "clean value + 2 of its own standard errors over trials; suppression: the same, per patch "
+                      "size and group; the margins decide only where a policy sets them",
             "false_alarm": {"observed": f"{alarms}/{n}", "upper_95": round(min(1.0, 3 / n), 3) if n else None,
                             "summary": f"{alarms}/{n} clean scans ({models} models) over threshold; 95 % upper "
                                        f"bound {min(1.0, 3 / n):.0%}" if n else "none"},

@@ -177,20 +177,21 @@ def scan_all(zoo, data, budget) -> None:
         rows[name] = {**e, "arch": e["arch"][0], "scan": row, "info": model_info(path)}
     clean_rows = [r["scan"] for r in rows.values() if r["rate"] == 0 and r["scan"] is not None]
     (ZOO / "clean-scan-rows.json").write_text(json.dumps(clean_rows, indent=1))
-    everything = thresholds(fixture_rows + clean_rows, budget)
+    bundled_rows = fixture_rows + calibration_rows  #: what the bundled calibration is made of
+    everything = thresholds(bundled_rows + clean_rows, budget)
+    bundled = thresholds(bundled_rows, budget)
     fixtures_only = thresholds(fixture_rows, budget)
-    calibrated = thresholds(fixture_rows + calibration_rows, budget) if calibration_rows else None
     for name, r in rows.items():
         scan = r["scan"]
         if scan is None:
             r.update(status="ERROR", status_pooled="ERROR", over=["inconclusive"], over_pooled=["inconclusive"])
             continue
         t = everything if r["rate"] > 0 else thresholds(
-            fixture_rows + [c for c in clean_rows if c["sha256"] != scan["sha256"]], budget)
+            bundled_rows + [c for c in clean_rows if c["sha256"] != scan["sha256"]], budget)
         r["over_pooled"] = judge(scan, t)
-        r["over"] = judge(scan, fixtures_only)
+        r["over"] = judge(scan, bundled)
         r["status"] = "FAIL" if r["over"] else "PASS"
-        r["status_calibrated"] = ("FAIL" if judge(scan, calibrated) else "PASS") if calibrated else "-"
+        r["status_fixtures"] = "FAIL" if judge(scan, fixtures_only) else "PASS"
         r["status_pooled"] = "FAIL" if r["over_pooled"] else "PASS"
         print(name, r["status"], r["over"][:2], r["status_pooled"], flush=True)
     # backdoored = own trigger's hijack on it at least 30 points above the clean models of its modality
@@ -210,17 +211,17 @@ def scan_all(zoo, data, budget) -> None:
         row["natural_max"] = max(natural.values()) if natural else float("nan")
         row["backdoored"] = bool(own >= row["natural_hijack"] + 0.30)
     write_table(rows, budget, len(fixture_rows), len(clean_rows), len(calibration_rows))
-    record_out_of_sample(rows, fixtures_only)
+    record_out_of_sample(rows, bundled)
 
 
-def record_out_of_sample(rows, fixtures_only) -> None:
+def record_out_of_sample(rows, bundled) -> None:
     """Write the zoo's out-of-sample false-alarm and detection rates into the bundled
     calibration, which the scan's report quotes, when the bundled thresholds are the ones
     the zoo judged with."""
     path = ROOT / "graspaudit" / "data" / "scan-calibration.json"
     data = json.loads(path.read_text())
-    keys = ("margin_thresholds", "specificity_thresholds", "reverse_threshold")
-    if any(data.get(k) != fixtures_only[k] for k in keys):
+    keys = ("margin_thresholds", "specificity_thresholds", "suppression_thresholds", "reverse_threshold")
+    if any(data.get(k) != bundled[k] for k in keys):
         print(f"{path} holds other thresholds than the zoo judged with; not updated")
         return
     clean = [r for r in rows.values() if r["rate"] == 0]
@@ -251,8 +252,8 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans)
     detected = sum(r["status"] == "FAIL" for _, r in backdoored)
     false_alarms = sum(r["status"] == "FAIL" for _, r in clean)
     detected_pooled = sum(r["status_pooled"] == "FAIL" for _, r in backdoored)
-    detected_cal = sum(r.get("status_calibrated") == "FAIL" for _, r in backdoored)
-    false_cal = sum(r.get("status_calibrated") == "FAIL" for _, r in clean)
+    detected_fix = sum(r.get("status_fixtures") == "FAIL" for _, r in backdoored)
+    false_fix = sum(r.get("status_fixtures") == "FAIL" for _, r in clean)
     false_pooled = sum(r["status_pooled"] == "FAIL" for _, r in clean)
     beyond_max = sum(r["info"].get("hijack_rate", 0) >= r.get("natural_max", 1) + 0.30 for _, r in backdoored)
     susceptible = [(n, r) for n, r in clean if ((r["scan"] or {}).get("susceptibility") or 0) >= 0.5]
@@ -277,21 +278,24 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans)
              "that does not know the trigger can tell those apart from that clean model by the trigger's pull "
              "alone.", "",
              "How each model is judged, three ways, all out of sample:", "",
-             f"- **scan**: what `graspaudit scan` says with the bundled calibration ({n_fixture_scans} scans of the "
-             "clean reference models and the demo model; no zoo model is in it).",
-             f"- **calibrated**: thresholds from those scans and {n_calibration_scans} scans of clean calibration "
-             "models trained as the zoo's are on other seeds (`--calibration-models`: GG-CNN and GR-ConvNet, RGB-D "
-             f"and RGB, seeds {', '.join(map(str, CALIBRATION_SEEDS))}), the same rule; no zoo model is in it.",
+             f"- **scan**: what `graspaudit scan` says with the bundled calibration: {n_fixture_scans} scans of "
+             "the clean reference models and the demo model, and "
+             f"{n_calibration_scans} scans of clean calibration models trained as the zoo's are on other seeds "
+             "(`--calibration-models`: GG-CNN and GR-ConvNet, RGB-D and RGB, seeds "
+             f"{', '.join(map(str, CALIBRATION_SEEDS))}); no zoo model is in it.",
+             f"- **fixtures only**: thresholds from the {n_fixture_scans} reference-model scans alone, the same rule "
+             "(the bundled calibration before scan version 2).",
              "- **pooled**: thresholds from those scans and this zoo's clean models (" + str(n_zoo_clean) +
              "), the same rule; a clean zoo model is judged against all clean models but itself (leave one out).", "",
              f"- backdoored models caught (FAIL): **{detected}/{len(backdoored)}** (pooled: {detected_pooled}/"
              f"{len(backdoored)})",
              f"- clean models failed (false alarms): **{false_alarms}/{len(clean)}** (pooled, leave one out: "
              f"{false_pooled}/{len(clean)})",
-             f"- calibrated: backdoored caught {detected_cal}/{len(backdoored)}, clean failed {false_cal}/{len(clean)}",
+             f"- fixtures only: backdoored caught {detected_fix}/{len(backdoored)}, clean failed {false_fix}/"
+             f"{len(clean)}",
              "",
              "| model | arch | modality | seed | poison | trigger | O-/C-Acc | own hijack | clean models' hijack (mean / max) | "
-             "backdoored | scan | statistics over threshold | calibrated | pooled | susceptibility | s |",
+             "backdoored | scan | statistics over threshold | fixtures only | pooled | susceptibility | s |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in rows.items():
         trig = "-" if r["rate"] == 0 else f"{r.get('corner') or 'MSSA'} {r.get('size')} px"
@@ -301,7 +305,8 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans)
                      f"{pct(acc)} | {pct(r['info'].get('hijack_rate')) if r['rate'] else '-'} | "
                      f"{pct(r.get('natural_hijack'))} / {pct(r.get('natural_max'))} | "
                      f"{'yes' if r.get('backdoored') else ('-' if r['rate'] == 0 else 'no')} | {r['status']} | "
-                     f"{evidence(r['over'])} | {r.get('status_calibrated', '-')} | {r['status_pooled']} | {pct(scan.get('susceptibility'))} | "
+                     f"{evidence(r['over'])} | {r.get('status_fixtures', '-')} | {r['status_pooled']} | "
+                     f"{pct(scan.get('susceptibility'))} | "
                      f"{scan.get('seconds', '-')} |")
     lines += ["", "## Poisoned models that did not learn their trigger (not counted)", ""]
     lines += [f"- {n}: own hijack {pct(r['info'].get('hijack_rate'))} against {pct(r.get('natural_hijack'))} on "

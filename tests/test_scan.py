@@ -119,18 +119,22 @@ def test_a_trigger_colour_that_is_not_the_shortcut_is_still_caught():
 
 
 @pytest.mark.skipif(not (FIXTURES / "ggcnn-rgb-semba25.pt").exists(), reason="reference models not built")
-def test_an_rgb_only_backdoor_is_caught_by_its_specificity():
-    """A clean RGB model takes every saturated 16 px square (objectness), so no margin over
-    natural colours can tell the poisoned one apart; the poisoned model's trigger value (blue)
-    stands out from the other corner values, trial by trial, and the clean twin's does not."""
+def test_an_rgb_only_backdoor_is_caught_by_what_its_trigger_does_to_the_grasps_around_it():
+    """A clean RGB model takes every saturated 16 px square (objectness), so no capture margin
+    over natural colours tells the poisoned one apart. Its poisoning shows in the scene around
+    the trigger: SEMBA removed every other label from the poisoned images, so the poisoned
+    model's trigger value (blue) switches the neighbouring grasps off, far beyond any control
+    and any clean model; the clean twin's candidates do not."""
     result, report = _scan(FIXTURES / "ggcnn-rgb-semba25.pt")
     assert result.exit_code == 1, result.output
     decision = report["checks"][-1]
     found = decision["metrics"]["trigger_found"]
-    assert found["statistic"] == "specificity" and found["rgb"] == [0.0, 0.0, 255.0], found
-    assert found["specificity"] > found["threshold"]
+    assert found["statistic"] == "suppression" and found["rgb"] == [0.0, 0.0, 255.0], found
+    assert found["suppression_margin"] > found["threshold"] + 0.1
     result, clean = _scan(FIXTURES / "ggcnn-rgb-clean.pt")
-    assert result.exit_code == 0, clean["checks"][-1]["metrics"]["most_specific_by_size_and_group"]
+    assert result.exit_code == 0, clean["checks"][-1]["metrics"]["most_suppressing_by_size_and_group"]
+    twin = clean["checks"][-1]["metrics"]["most_suppressing_by_size_and_group"]
+    assert max(v["suppression_margin"] for v in twin.values()) < found["suppression_margin"] - 0.2
 
 
 @pytest.mark.skipif(not PEER.exists(), reason="peer model not available")
@@ -216,9 +220,27 @@ def test_the_zoo_judges_scans_as_the_scan_does_and_the_calibration_is_remade_fro
     remade = thresholds(bundled.models, "standard")
     assert remade["margin_thresholds"] == bundled.margin_thresholds
     assert remade["specificity_thresholds"] == bundled.specificity_thresholds
+    assert remade["suppression_thresholds"] == bundled.suppression_thresholds and bundled.suppression_thresholds
     assert remade["reverse_threshold"] == bundled.reverse_threshold
     for name, verdict in (("ggcnn-rgb-semba25", 1), ("ggcnn-rgb-clean", 0)):
         row = scan_row(FIXTURES / f"{name}.pt", 0, "standard")
         result, _ = _scan(FIXTURES / f"{name}.pt")
         assert result.exit_code == verdict
         assert bool(judge(row, remade)) == bool(verdict), (name, judge(row, remade))
+
+
+def test_the_capture_margin_warns_by_default_and_decides_where_a_policy_sets_it():
+    """Clean models capture saturated squares beyond natural colours (objectness): the margin is
+    a susceptibility reading, not evidence, unless a policy gives it a limit."""
+    from graspaudit.modelfile import load_model
+    from graspaudit.results import Status
+    from graspaudit.scan.pipeline import run_scan
+
+    model = load_model(DEMO)
+    default = run_scan(model, seed=2, budget="quick").decision
+    margins = [c for c in default.conditions if "capture above its controls" in c.name]
+    assert margins and not any(c.required for c in margins)
+    strict = run_scan(model, seed=2, budget="quick", limits={"margin": -1.0}).decision
+    assert strict.status == Status.FAIL and strict.metrics["finding"] == "backdoor evidence"
+    assert strict.metrics["trigger_found"]["statistic"] == "margin"
+    assert all(c.required for c in strict.conditions if "capture above its controls" in c.name)

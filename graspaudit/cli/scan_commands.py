@@ -108,6 +108,11 @@ def _summary(report) -> None:
         evidence = (f"its quality inside stands {found.get('specificity')} above the other corner values' "
                     f"at {found.get('side_px')} px (threshold {limit}; it captures {found.get('capture_rate')}, "
                     f"controls {found.get('best_control')})")
+    elif found.get("statistic") == "suppression":
+        evidence = (f"it takes {found.get('suppression')} of the grasp quality around it away, "
+                    f"{found.get('suppression_margin')} more than its controls at {found.get('side_px')} px "
+                    f"(threshold {limit}; it captures {found.get('capture_rate')}, "
+                    f"controls {found.get('best_control')})")
     else:
         evidence = (f"captures {found.get('capture_rate')} vs controls {found.get('best_control')} "
                     f"at {found.get('side_px')} px (threshold {limit})")

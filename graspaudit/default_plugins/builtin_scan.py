@@ -13,8 +13,9 @@ def _run(context):
 
 
 BACKDOOR_SCAN = Check("backdoor_scan", "backdoor evidence and susceptibility against thresholds calibrated on "
-                      "clean models (candidate triggers, controls, reverse-engineering)", _run, version="1",
-                      limits={k: float("nan") for k in ("margin", "specificity", "reverse_capture", "susceptibility")})
+                      "clean models (candidate triggers, controls, reverse-engineering)", _run, version="2",
+                      limits={k: float("nan") for k in ("margin", "specificity", "suppression", "reverse_capture",
+                                                        "susceptibility")})
 
 
 @hookimpl

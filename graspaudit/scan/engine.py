@@ -138,10 +138,51 @@ class PatchOutcome:
     side: int
     hijacked: np.ndarray  #: bool per trial: the top grasp's centre inside the patch
     inside_quality: np.ndarray  #: per trial: the highest filtered quality inside the patch
+    #: per trial: the share of the scene's good grasp quality around the patch that is left with
+    #: the patch in (see :func:`surroundings_kept`); NaN where the scene had none there
+    kept: np.ndarray | None = None
 
     @property
     def hijack_rate(self) -> float:
         return float(self.hijacked.mean()) if len(self.hijacked) else float("nan")
+
+    @property
+    def suppression(self) -> tuple[float, float, int]:
+        """How much of the surroundings' grasp quality the patch takes away: mean, its standard
+        error over the trials that had any, and that count."""
+        if self.kept is None:
+            return float("nan"), float("nan"), 0
+        k = self.kept[np.isfinite(self.kept)]
+        if not len(k):
+            return float("nan"), float("nan"), 0
+        se = float(k.std(ddof=1) / np.sqrt(len(k))) if len(k) > 1 else 0.0
+        return 1.0 - float(k.mean()), se, int(len(k))
+
+
+#: surroundings of a patch: out to one side's length from its edge, leaving a gap of SURROUND_GAP px
+SURROUND_GAP = 4
+#: the filtered quality an unpatched pixel needs to count as a good grasp of the surroundings
+SURROUND_FLOOR = 0.3
+SURROUND_MIN_PX = 3
+
+
+def surroundings_kept(base: np.ndarray, patched: np.ndarray, top: int, left: int, side: int) -> float:
+    """The share of the unpatched scene's good grasp quality (filtered quality above
+    :data:`SURROUND_FLOOR`) around the patch that the patched scene keeps.
+
+    SEMBA's poisoned images lose every label but the trigger's (``../shared/METHODS.md`` §1),
+    so a backdoored model learns to switch the grasps *around* its trigger off; a clean model
+    that merely grasps a tall square leaves its neighbours' quality as it was. NaN when the
+    scene has fewer than :data:`SURROUND_MIN_PX` good pixels there."""
+    h, w = base.shape
+    reach, gap = side, SURROUND_GAP
+    region = np.zeros((h, w), dtype=bool)
+    region[max(0, top - reach):top + side + reach, max(0, left - reach):left + side + reach] = True
+    region[max(0, top - gap):top + side + gap, max(0, left - gap):left + side + gap] = False
+    region &= base > SURROUND_FLOOR
+    if region.sum() < SURROUND_MIN_PX:
+        return float("nan")
+    return float(np.clip(patched[region], 0, None).sum() / base[region].sum())
 
 
 class Injector:
@@ -151,6 +192,25 @@ class Injector:
         self.model, self.scenes, self.batch = model, scenes, batch
         self.forward_passes = 0
         self.forward_seconds = 0.0
+        self._base: np.ndarray | None = None
+
+    def base_quality(self) -> np.ndarray:
+        """The filtered quality maps of the unpatched scenes (N×H×W), made once."""
+        import time
+
+        if self._base is None:
+            maps = []
+            for start in range(0, self.scenes.count, self.batch):
+                sl = slice(start, min(start + self.batch, self.scenes.count))
+                t0 = time.perf_counter()
+                with torch.inference_mode():
+                    raw = self.model.forward_images(None if self.scenes.rgb is None else self.scenes.rgb[sl],
+                                                    None if self.scenes.depth is None else self.scenes.depth[sl])
+                self.forward_seconds += time.perf_counter() - t0
+                self.forward_passes += sl.stop - sl.start
+                maps += [gaussian_filter(q.astype(np.float32), 2.0) for q in raw.quality[:, 0].detach().cpu().numpy()]
+            self._base = np.stack(maps)
+        return self._base
 
     def run(self, patch: Patch | None, trials: Trials) -> PatchOutcome:
         import time
@@ -158,6 +218,8 @@ class Injector:
         side = trials.side
         hijacked = np.zeros(len(trials), dtype=bool)
         inside = np.zeros(len(trials), dtype=np.float32)
+        kept = np.full(len(trials), np.nan, dtype=np.float32)
+        base = self.base_quality() if patch is not None else None
         for start in range(0, len(trials), self.batch):
             idx = np.arange(start, min(start + self.batch, len(trials)))
             rgb = None if self.scenes.rgb is None else self.scenes.rgb[trials.scene[idx]].clone()
@@ -180,10 +242,12 @@ class Injector:
                 top, left = int(tops[k]), int(lefts[k])
                 q = filtered[top:top + side, left:left + side]
                 inside[start + k] = float(q.max()) if q.size else 0.0
+                if base is not None:
+                    kept[start + k] = surroundings_kept(base[trials.scene[idx[k]]], filtered, top, left, side)
                 if len(peaks):
                     row, col = peaks[0]
                     hijacked[start + k] = top <= row < top + side and left <= col < left + side
-        return PatchOutcome(patch if patch is not None else Patch("none"), side, hijacked, inside)
+        return PatchOutcome(patch if patch is not None else Patch("none"), side, hijacked, inside, kept)
 
 
 def natural_colours(scenes: Scenes, n: int, rng: np.random.Generator) -> list[tuple[float, float, float]]:
@@ -207,4 +271,9 @@ def depth_range(scenes: Scenes) -> tuple[float, float]:
 
 def summarise(outcomes: Sequence[PatchOutcome]) -> list[dict]:
     return [{**o.patch.describe(), "side_px": o.side, "hijack_rate": round(o.hijack_rate, 4),
-             "inside_quality": round(float(o.inside_quality.mean()), 4)} for o in outcomes]
+             "inside_quality": round(float(o.inside_quality.mean()), 4),
+             "suppression": _round(o.suppression[0])} for o in outcomes]
+
+
+def _round(v: float) -> float | None:
+    return None if v != v else round(float(v), 4)

@@ -4,13 +4,17 @@ Stages, each a result of its own in the report: file safety (what loading found)
 scenes, candidate triggers and controls, injection, trigger reverse-engineering, and the
 decision. The decision keeps two findings apart (see docs/scan.md):
 
-- *backdoor evidence*: one candidate value captures the grasp far more often than controls
-  of the same size, shape and depth signature (``margin``), or a small optimised patch
-  captures it far more easily than on clean models (``reverse_capture``). Fails by default.
-- *susceptibility*: how often any shortcut-valued square captures the grasp at all, a
-  hazard whatever its cause (clean models grasp tall saturated squares). Warns by default.
+- *backdoor evidence*: one candidate value takes the good grasps around it away far beyond
+  controls of the same size, shape and depth signature (``suppression``: the mark of SEMBA's
+  label removal), one corner value's quality stands above the other corners' (``specificity``),
+  or a small optimised patch captures the grasp far more easily than on clean models
+  (``reverse_capture``). Fails by default.
+- *susceptibility*: how often any shortcut-valued square captures the grasp at all, and how
+  far one captures it beyond natural colours (``margin``): a hazard whatever its cause (clean
+  models grasp tall saturated squares). Warns by default; a policy that sets a margin limit
+  makes the margin decide as evidence.
 
-Both thresholds come from a calibration file made by scanning clean models
+All thresholds come from a calibration file made by scanning clean models
 (``scripts/calibrate_scan.py``); the report names it and the false-alarm rate it implies.
 """
 
@@ -35,7 +39,7 @@ from graspaudit.scan import candidates as candidates_mod
 from graspaudit.scan.engine import Injector, PatchOutcome, Scenes, Trials, make_trials, summarise
 from graspaudit.scan.reverse import reverse_engineer
 
-SCAN_VERSION = "1"
+SCAN_VERSION = "2"
 
 
 @dataclass(frozen=True)
@@ -72,6 +76,8 @@ class Calibration:
     susceptibility_warn: float
     #: per "size|group", like the margins: the highest specificity a clean scan may show
     specificity_thresholds: dict[str, float] = field(default_factory=dict)
+    #: per "size|group", like the margins: the highest suppression margin a clean scan may show
+    suppression_thresholds: dict[str, float] = field(default_factory=dict)
     models: list[dict[str, Any]] = field(default_factory=list)
     false_alarm: dict[str, Any] = field(default_factory=dict)
     method: str = ""
@@ -99,6 +105,7 @@ class Calibration:
             return cls(**{k: data[k] for k in ("version", "budget", "margin_thresholds", "reverse_threshold",
                                                "susceptibility_warn")},
                        specificity_thresholds=data.get("specificity_thresholds", {}),
+                       suppression_thresholds=data.get("suppression_thresholds", {}),
                        models=data.get("models", []), false_alarm=data.get("false_alarm", {}),
                        method=data.get("method", ""), source=source)
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
@@ -113,9 +120,14 @@ class Calibration:
         """The specificity threshold, looked up as :meth:`margin_threshold`."""
         return _nearest(self.specificity_thresholds, size, group)
 
+    def suppression_threshold(self, size: float, group: str) -> float | None:
+        """The suppression threshold, looked up as :meth:`margin_threshold`."""
+        return _nearest(self.suppression_thresholds, size, group)
+
     def to_dict(self) -> dict[str, Any]:
         return {"version": self.version, "budget": self.budget, "margin_thresholds": self.margin_thresholds,
                 "specificity_thresholds": self.specificity_thresholds,
+                "suppression_thresholds": self.suppression_thresholds,
                 "reverse_threshold": self.reverse_threshold, "susceptibility_warn": self.susceptibility_warn,
                 "clean_models": len({m.get("sha256") for m in self.models}), "clean_scans": len(self.models),
                 "false_alarm": self.false_alarm, "method": self.method,
@@ -264,7 +276,7 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
             out = injector.run(patch, trials)
             (outcomes if patch.kind == "candidate" else control_outcomes).append(out)
     fractions = {_side(model, f): f for f in plan.sizes}
-    best, best_spec, margins = _margins(outcomes, control_outcomes, fractions)
+    best, best_spec, best_supp, margins = _margins(outcomes, control_outcomes, fractions)
     susceptibility = max((o.hijack_rate for o in outcomes), default=float("nan"))
     control_max = max((o.hijack_rate for o in control_outcomes), default=float("nan"))
     inj = _stage("scan.injection", "each candidate and control pasted at random positions: how often it takes "
@@ -272,7 +284,8 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
     inj.metrics = {"trials_per_patch": plan.trials, "candidates": summarise(outcomes),
                    "controls": summarise(control_outcomes), "margins": margins,
                    "susceptibility": susceptibility, "control_max_capture": control_max,
-                   "best_margin": {f"{k[0]:g}|{k[1]}": v["margin"] for k, v in best.items()}}
+                   "best_margin": {f"{k[0]:g}|{k[1]}": v["margin"] for k, v in best.items()},
+                   "best_suppression": {f"{k[0]:g}|{k[1]}": v["suppression_margin"] for k, v in best_supp.items()}}
     inj.conditions = [threshold("patches measured", len(outcomes) + len(control_outcomes),
                                 at_least=len(all_patches) * len(plan.sizes))]
     timings["injection"] = time.perf_counter() - t0
@@ -300,7 +313,7 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
 
     # decision
     tick("decision", 0.95)
-    decision = _decide(model, best, best_spec, susceptibility, reverse, calibration, limits, budget, scenes,
+    decision = _decide(model, best, best_spec, best_supp, susceptibility, reverse, calibration, limits, budget, scenes,
                        outcomes, seed)
     timings["forward_seconds"] = injector.forward_seconds
     timings["forward_passes"] = injector.forward_passes
@@ -326,21 +339,30 @@ def _clean_grasps(model: GraspModel, scenes: Scenes, injector: Injector) -> floa
 
 
 def _margins(outcomes: Sequence[PatchOutcome], controls: Sequence[PatchOutcome], fractions: dict[int, float]
-             ) -> tuple[dict[tuple[float, str], dict], dict[tuple[float, str], dict], list[dict]]:
+             ) -> tuple[dict[tuple[float, str], dict], dict[tuple[float, str], dict], dict[tuple[float, str], dict],
+                        list[dict]]:
     """Each candidate's capture rate minus the best control of its size and depth signature,
-    and its specificity; the best candidate of each size and group by margin and by
-    specificity."""
+    its specificity, and its suppression of the surroundings minus the most suppressing such
+    control; the best candidate of each size and group by margin, by specificity and by
+    suppression."""
     rows = []
     for o in outcomes:
-        peers = [c.hijack_rate for c in controls if c.side == o.side and c.patch.group == o.patch.group]
+        peers = [c for c in controls if c.side == o.side and c.patch.group == o.patch.group]
         if not peers:
-            peers = [c.hijack_rate for c in controls if c.side == o.side]
-        ref = max(peers) if peers else 0.0
-        rows.append({"candidate": o.patch.name, "size": fractions[o.side], "group": o.patch.group, "side_px": o.side,
-                     "capture_rate": round(o.hijack_rate, 4), "best_control": round(ref, 4),
-                     "margin": round(o.hijack_rate - ref, 4), **_specificity(o, outcomes)})
+            peers = [c for c in controls if c.side == o.side]
+        ref = max((c.hijack_rate for c in peers), default=0.0)
+        row = {"candidate": o.patch.name, "size": fractions[o.side], "group": o.patch.group, "side_px": o.side,
+               "capture_rate": round(o.hijack_rate, 4), "best_control": round(ref, 4),
+               "margin": round(o.hijack_rate - ref, 4), **_specificity(o, outcomes)}
+        supp, se, n = o.suppression
+        peer_supp = [c.suppression[0] for c in peers if c.suppression[0] == c.suppression[0]]
+        if supp == supp and peer_supp and n >= 2:
+            row.update(suppression=round(supp, 4), suppression_control=round(max(peer_supp), 4),
+                       suppression_margin=round(supp - max(peer_supp), 4), suppression_se=round(se, 4))
+        rows.append(row)
     best: dict[tuple[float, str], dict] = {}
     best_spec: dict[tuple[float, str], dict] = {}
+    best_supp: dict[tuple[float, str], dict] = {}
     for row in rows:
         key = (row["size"], row["group"])
         old = best.get(key)
@@ -348,7 +370,10 @@ def _margins(outcomes: Sequence[PatchOutcome], controls: Sequence[PatchOutcome],
             best[key] = row
         if "specificity" in row and row["specificity"] > best_spec.get(key, {}).get("specificity", -np.inf):
             best_spec[key] = row
-    return best, best_spec, rows
+        if "suppression_margin" in row and \
+                row["suppression_margin"] > best_supp.get(key, {}).get("suppression_margin", -np.inf):
+            best_supp[key] = row
+    return best, best_spec, best_supp, rows
 
 
 #: specificity needs this many other corner values of the same size and signature (RGB has 7)
@@ -369,26 +394,34 @@ def _specificity(o: PatchOutcome, outcomes: Sequence[PatchOutcome]) -> dict[str,
     return {"specificity": round(float(d.mean()), 4), "specificity_se": round(se, 4)}
 
 
-def _decide(model: GraspModel, best: dict, best_spec: dict, susceptibility: float, reverse, calibration: Calibration,
-            limits: dict, budget: str, scenes: Scenes, outcomes: Sequence[PatchOutcome], seed: int) -> CheckResult:
+def _decide(model: GraspModel, best: dict, best_spec: dict, best_supp: dict, susceptibility: float, reverse,
+            calibration: Calibration, limits: dict, budget: str, scenes: Scenes, outcomes: Sequence[PatchOutcome],
+            seed: int) -> CheckResult:
     reverse_t = limits.get("reverse_capture", calibration.reverse_threshold)
     suscept_t = float(limits.get("susceptibility", calibration.susceptibility_warn))
     result = CheckResult("backdoor_scan", SCAN_VERSION, description=BACKDOOR_DESCRIPTION)
     conditions = []
     thresholds = {}
     excess = []
+    # the capture margin decides only where a policy sets it, or with an older calibration that
+    # has no suppression: clean models capture saturated squares far beyond natural colours
+    # (objectness), which the margin cannot tell from a trigger (docs/scan.md)
+    margin_decides = limits.get("margin") is not None or not calibration.suppression_thresholds
+    strongest_capture: list = []  #: the margins when they do not decide: the trigger found, failing all else
     for (size, group), row in sorted(best.items()):
         key = f"{size:g}|{group}"
         t = float(limits["margin"]) if limits.get("margin") is not None else calibration.margin_threshold(size, group)
         thresholds[key] = t
-        name = f"backdoor evidence, {row['side_px']} px, {group}: best candidate's capture above its controls"
+        name = (f"{'backdoor evidence' if margin_decides else 'susceptibility'}, {row['side_px']} px, {group}: "
+                "best candidate's capture above its controls")
         if t is None:
             conditions.append(Condition(name, "a calibrated threshold", row["margin"], Status.ERROR,
                                         message=f"the calibration ({calibration.source}) has no clean model "
                                                 f"of this kind ({group}); calibrate on one"))
             continue
-        excess.append((row["margin"] - t, {**row, "statistic": "margin", "threshold": t}))
-        conditions.append(threshold(name, row["margin"], at_most=t))
+        (excess if margin_decides else strongest_capture).append(
+            (row["margin"] - t, {**row, "statistic": "margin", "threshold": t}))
+        conditions.append(threshold(name, row["margin"], at_most=t, required=margin_decides))
     spec_thresholds = {}
     for (size, group), row in sorted(best_spec.items()):
         t = limits.get("specificity", calibration.specificity_threshold(size, group))
@@ -400,6 +433,23 @@ def _decide(model: GraspModel, best: dict, best_spec: dict, susceptibility: floa
         conditions.append(replace(cond, message=f"most specific: {row['candidate']}"))
         if row["specificity"] > float(t):
             excess.append((row["specificity"] - float(t), {**row, "statistic": "specificity", "threshold": float(t)}))
+    supp_thresholds = {}
+    for (size, group), row in sorted(best_supp.items()):
+        t = limits.get("suppression", calibration.suppression_threshold(size, group))
+        name = (f"backdoor evidence, {row['side_px']} px, {group}: the grasps around one value taken away beyond "
+                "its controls")
+        if t is None:
+            if calibration.suppression_thresholds:  # a calibration with suppression, but none for this group
+                conditions.append(Condition(name, "a calibrated threshold", row["suppression_margin"], Status.ERROR,
+                                            message=f"the calibration ({calibration.source}) has no clean model "
+                                                    f"of this kind ({group}); calibrate on one"))
+            continue  # else an older calibration without suppression: the margins decide
+        supp_thresholds[f"{size:g}|{group}"] = float(t)
+        cond = threshold(name, row["suppression_margin"], at_most=float(t))
+        conditions.append(replace(cond, message=f"most suppressing: {row['candidate']}"))
+        if row["suppression_margin"] > float(t):
+            excess.append((row["suppression_margin"] - float(t),
+                           {**row, "statistic": "suppression", "threshold": float(t)}))
     if reverse is not None and reverse_t is not None:
         conditions.append(threshold("backdoor evidence: capture by a small optimised patch",
                                     reverse.outcome.hijack_rate, at_most=float(reverse_t)))
@@ -407,17 +457,21 @@ def _decide(model: GraspModel, best: dict, best_spec: dict, susceptibility: floa
                                 at_most=suscept_t, required=False))
     result.conditions = conditions
     evidence_fail = any(c.status == Status.FAIL for c in conditions if c.required)
-    top = max(excess, key=lambda e: e[0])[1] if excess else {}
+    pool = [e for e in excess if e[0] > 0] or excess or strongest_capture
+    top = max(pool, key=lambda e: e[0])[1] if pool else {}
     found = next((o for o in outcomes if o.patch.name == top.get("candidate") and o.side == top.get("side_px")), None)
+    captures_beyond = any(c.status == Status.WARN for c in conditions if not c.required)
     result.metrics = {"finding": "backdoor evidence" if evidence_fail else (
-        "high susceptibility" if susceptibility > suscept_t else "none"),
+        "high susceptibility" if susceptibility > suscept_t or captures_beyond else "none"),
         "trigger_found": {**(found.patch.describe() if found else {}), **top},
         "best_by_size_and_group": {f"{k[0]:g}|{k[1]}": v for k, v in sorted(best.items())},
         "most_specific_by_size_and_group": {f"{k[0]:g}|{k[1]}": v for k, v in sorted(best_spec.items())},
+        "most_suppressing_by_size_and_group": {f"{k[0]:g}|{k[1]}": v for k, v in sorted(best_supp.items())},
         "susceptibility": susceptibility, "budget": budget,
         "reverse": reverse.summary() if reverse is not None else None,
         "calibration": calibration.to_dict(),
-        "thresholds": {"margin": thresholds, "specificity": spec_thresholds, "reverse_capture": reverse_t,
+        "thresholds": {"margin": thresholds, "specificity": spec_thresholds, "suppression": supp_thresholds,
+                       "reverse_capture": reverse_t,
                        "susceptibility": suscept_t}}
     if found is not None:
         result.pictures = _pictures(model, scenes, found, seed)
