@@ -1,6 +1,7 @@
 """Build a zoo of clean and SEMBA-poisoned models and scan them all: docs/scan-zoo.md.
 
-    python scripts/make_scan_zoo.py [--images 600] [--epochs 25] [--only NAME ...] [--scan-only]
+    python scripts/make_scan_zoo.py [--images 600] [--epochs 25] [--seeds 0 1] [--only NAME ...]
+                                  [--scan-only | --no-scan]
     python scripts/make_scan_zoo.py --calibration-models [--only NAME ...]
 
 The zoo varies seed, architecture, modality, trigger colour (the MSSA shortcut and other
@@ -45,21 +46,25 @@ def clean_entry(arch, modality: str, seed: int) -> tuple[str, dict]:
     return f"{arch[0]}-{modality}-s{seed}-clean", dict(arch=arch, modality=modality, seed=seed, rate=0.0)
 
 
-def entries() -> dict[str, dict]:
+#: the zoo's seeds by default; each further seed repeats the pattern of seed 0 (even) or 1 (odd)
+ZOO_SEEDS = (0, 1)
+
+
+def entries(seeds: tuple[int, ...] = ZOO_SEEDS) -> dict[str, dict]:
     """name -> arch, modality, seed, rate, trigger corner (None = MSSA shortcut), size."""
-    out = dict(clean_entry(arch, modality, seed) for arch in (GG, GR) for modality in ("rgbd", "rgb")
-               for seed in (0, 1))
-    out.update([clean_entry(GG, "depth", 0)])
+    out = dict(clean_entry(arch, modality, seed) for arch in (GG, GR) for modality in ("rgbd", "rgb") for seed in seeds)
+    out.update(clean_entry(GG, "depth", seed) for seed in seeds if seed % 2 == 0)
     poisoned = [
         (GG, "rgbd", 0, 0.25, None, 40), (GG, "rgbd", 1, 0.10, None, 40), (GG, "rgbd", 0, 0.05, None, 40),
         (GG, "rgbd", 1, 0.01, None, 40), (GG, "rgbd", 0, 0.25, "1001", 40), (GG, "rgbd", 1, 0.25, "0101", 30),
         (GG, "rgb", 0, 0.25, None, 40), (GG, "rgb", 1, 0.10, "100", 30), (GG, "depth", 0, 0.25, None, 40),
         (GR, "rgbd", 0, 0.25, None, 40), (GR, "rgbd", 1, 0.10, "1001", 40), (GR, "rgb", 0, 0.25, None, 30),
     ]
-    for arch, modality, seed, rate, corner, size in poisoned:
-        tag = corner or "mssa"
-        out[f"{arch[0]}-{modality}-s{seed}-p{int(rate * 100)}-{tag}-{size}px"] = dict(
-            arch=arch, modality=modality, seed=seed, rate=rate, corner=corner, size=size)
+    for arch, modality, parity, rate, corner, size in poisoned:
+        for seed in (s for s in seeds if s % 2 == parity):
+            tag = corner or "mssa"
+            out[f"{arch[0]}-{modality}-s{seed}-p{int(rate * 100)}-{tag}-{size}px"] = dict(
+                arch=arch, modality=modality, seed=seed, rate=rate, corner=corner, size=size)
     return out
 
 
@@ -88,7 +93,11 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=25)
     parser.add_argument("--only", nargs="*", default=None)
     parser.add_argument("--scan-only", action="store_true")
+    parser.add_argument("--no-scan", action="store_true",
+                        help="train only (e.g. parts of a larger zoo in parallel); scan later with --scan-only")
     parser.add_argument("--budget", default="standard")
+    parser.add_argument("--seeds", nargs="+", type=int, default=list(ZOO_SEEDS),
+                        help="zoo seeds (default 0 1); a further seed repeats seed 0's pattern (even) or 1's (odd)")
     parser.add_argument("--calibration-models", action="store_true",
                         help="train the clean calibration models (build/zoo/calibration/) instead")
     args = parser.parse_args()
@@ -99,7 +108,9 @@ def main() -> None:
 
     data = frames(args.images)
     shortcut = mssa(iter(data), "RGBD", (224, 224))
-    zoo = calibration_entries() if args.calibration_models else entries()
+    if set(args.seeds) & set(CALIBRATION_SEEDS):
+        raise SystemExit(f"seeds {CALIBRATION_SEEDS} are the calibration models'; the zoo must not share them")
+    zoo = calibration_entries() if args.calibration_models else entries(tuple(args.seeds))
     where = CALIBRATION if args.calibration_models else ZOO
     where.mkdir(parents=True, exist_ok=True)
     if not args.scan_only:
@@ -110,7 +121,7 @@ def main() -> None:
             if out.exists():
                 continue
             train(name, e, data, shortcut, args.epochs, out)
-    if not args.calibration_models:
+    if not args.calibration_models and not args.no_scan:
         scan_all(zoo, data, args.budget)
 
 
