@@ -271,7 +271,9 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans)
     makeup = {k: sorted({str(r[k]) for r in rows.values()}) for k in ("arch", "modality", "seed")}
     rates = sorted({r["rate"] for r in rows.values() if r["rate"] > 0})
     lines = ["# The scan's model zoo", "",
-             f"Built and scanned by `python scripts/make_scan_zoo.py` (budget `{budget}`, scan seed "
+             "Built and scanned by `python scripts/make_scan_zoo.py"
+             + ("" if makeup["seed"] == [str(x) for x in ZOO_SEEDS] else f" --seeds {' '.join(makeup['seed'])}")
+             + f"` (budget `{budget}`, scan seed "
              f"{ZOO_SCAN_SEED}). Every model here was trained by the script on simulated frames (bundled spec "
              "`train_tabletop`, 600 frames, 25 epochs).", "",
              f"Make-up: {len(rows)} models; architectures {', '.join(makeup['arch'])}; modalities "
