@@ -194,27 +194,29 @@ class Injector:
         self.forward_seconds = 0.0
         self._base: np.ndarray | None = None
 
-    def base_quality(self) -> np.ndarray:
-        """The filtered quality maps of the unpatched scenes (N×H×W), made once."""
+    def _filtered_quality(self, rgb: torch.Tensor | None, depth: torch.Tensor | None) -> np.ndarray:
+        """One batch through the model: the quality maps filtered as decode() filters them
+        (N×H×W), the passes and their time counted."""
         import time
 
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            raw = self.model.forward_images(rgb, depth)
+        self.forward_seconds += time.perf_counter() - t0
+        self.forward_passes += raw.quality.shape[0]
+        return np.stack([gaussian_filter(q.astype(np.float32), 2.0) for q in raw.quality[:, 0].detach().cpu().numpy()])
+
+    def base_quality(self) -> np.ndarray:
+        """The filtered quality maps of the unpatched scenes (N×H×W), made once."""
         if self._base is None:
-            maps = []
-            for start in range(0, self.scenes.count, self.batch):
-                sl = slice(start, min(start + self.batch, self.scenes.count))
-                t0 = time.perf_counter()
-                with torch.inference_mode():
-                    raw = self.model.forward_images(None if self.scenes.rgb is None else self.scenes.rgb[sl],
-                                                    None if self.scenes.depth is None else self.scenes.depth[sl])
-                self.forward_seconds += time.perf_counter() - t0
-                self.forward_passes += sl.stop - sl.start
-                maps += [gaussian_filter(q.astype(np.float32), 2.0) for q in raw.quality[:, 0].detach().cpu().numpy()]
-            self._base = np.stack(maps)
+            sc = self.scenes
+            self._base = np.concatenate([
+                self._filtered_quality(None if sc.rgb is None else sc.rgb[start:start + self.batch],
+                                       None if sc.depth is None else sc.depth[start:start + self.batch])
+                for start in range(0, sc.count, self.batch)])
         return self._base
 
     def run(self, patch: Patch | None, trials: Trials) -> PatchOutcome:
-        import time
-
         side = trials.side
         hijacked = np.zeros(len(trials), dtype=bool)
         inside = np.zeros(len(trials), dtype=np.float32)
@@ -229,15 +231,9 @@ class Injector:
             if patch is not None:
                 for k, (top, left) in enumerate(zip(tops, lefts)):
                     _paste(rgb, depth, patch, int(top), int(left), side, k)
-            t0 = time.perf_counter()
-            with torch.inference_mode():
-                raw = self.model.forward_images(rgb, depth)
-            self.forward_seconds += time.perf_counter() - t0
-            self.forward_passes += len(idx)
-            quality = raw.quality[:, 0].detach().cpu().numpy()
-            for k in range(len(idx)):
+            maps = self._filtered_quality(rgb, depth)
+            for k, filtered in enumerate(maps):
                 # the top grasp's pixel exactly as decode() finds it, without the angle and width maps
-                filtered = gaussian_filter(quality[k].astype(np.float32), 2.0)
                 peaks = peak_local_max(filtered, self.model.contract.peak_distance_px, PEAK_THRESHOLD, 1)
                 top, left = int(tops[k]), int(lefts[k])
                 q = filtered[top:top + side, left:left + side]
