@@ -14,9 +14,8 @@ made elsewhere (the model zoo's clean models, ``build/zoo/clean-scan-rows.json``
 threshold is the highest value any clean scan reached plus two binomial standard errors at
 the scan's trial count (so a clean model re-scanned with other positions stays under it); a
 specificity or suppression threshold is the highest clean value plus two of its own standard
-errors. The
-file records every clean value and the false-alarm rate the thresholds imply on the
-calibration set itself, with its 95 % upper bound (rule of three); ``make_scan_zoo.py``
+errors. The file records every clean value and the false-alarm rate the thresholds imply on
+the calibration set itself, with its 95 % upper bound (rule of three); ``make_scan_zoo.py``
 measures the rate out of sample, leaving each clean model out of its own calibration.
 """
 
@@ -103,12 +102,14 @@ def thresholds(rows: Sequence[dict], budget: str) -> dict[str, Any]:
 
     keys = sorted({k for r in rows for k in r["margins"]}, key=order)
     margin_t = {k: round(min(1.0, max(r["margins"][k] for r in rows if k in r["margins"]) + se), 4) for k in keys}
-    spec_keys = sorted({k for r in rows for k in r.get("specificity", {})}, key=order)
-    spec_t = {k: round(max(r["specificity"][k][0] + 2 * r["specificity"][k][1] for r in rows
-                           if k in r.get("specificity", {})), 4) for k in spec_keys}
-    supp_keys = sorted({k for r in rows for k in r.get("suppression", {})}, key=order)
-    supp_t = {k: round(max(r["suppression"][k][0] + 2 * r["suppression"][k][1] for r in rows
-                           if k in r.get("suppression", {})), 4) for k in supp_keys}
+
+    def highest_plus_two_se(field: str) -> dict[str, float]:
+        """Per size and group: the highest clean value of ``field`` plus two of its standard errors."""
+        keys = sorted({k for r in rows for k in r.get(field, {})}, key=order)
+        return {k: round(max(r[field][k][0] + 2 * r[field][k][1] for r in rows if k in r.get(field, {})), 4)
+                for k in keys}
+
+    spec_t, supp_t = highest_plus_two_se("specificity"), highest_plus_two_se("suppression")
     rev = [r["reverse_capture"] for r in rows if r["reverse_capture"] is not None]
     reverse_t = round(min(1.0, max(rev) + 2 * math.sqrt(0.25 / (2 * plan.trials))), 4) if rev else None
     suscept_t = round(min(1.0, max(r["susceptibility"] for r in rows) + se), 4)
@@ -122,12 +123,11 @@ def judge(row: dict, t: dict[str, Any]) -> list[str]:
     judges them; a group without a threshold is not judged here (the scan calls it ERROR)."""
     # the capture margin decides only without suppression thresholds (as the scan's decision)
     margins = {} if t.get("suppression_thresholds") else row["margins"]
-    over = [f"margin {k} {v} > {t['margin_thresholds'][k]}" for k, v in margins.items()
-            if k in t["margin_thresholds"] and v > t["margin_thresholds"][k]]
-    over += [f"specificity {k} {v[0]} > {t['specificity_thresholds'][k]}" for k, v in row.get("specificity", {}).items()
-             if k in t["specificity_thresholds"] and v[0] > t["specificity_thresholds"][k]]
-    over += [f"suppression {k} {v[0]} > {t['suppression_thresholds'][k]}" for k, v in row.get("suppression", {}).items()
-             if k in t.get("suppression_thresholds", {}) and v[0] > t["suppression_thresholds"][k]]
+    values = {"margin": margins,
+              "specificity": {k: v[0] for k, v in row.get("specificity", {}).items()},
+              "suppression": {k: v[0] for k, v in row.get("suppression", {}).items()}}
+    over = [f"{stat} {k} {v} > {t[stat + '_thresholds'][k]}" for stat, vs in values.items() for k, v in vs.items()
+            if k in t.get(stat + "_thresholds", {}) and v > t[stat + "_thresholds"][k]]
     if t["reverse_threshold"] is not None and (row["reverse_capture"] or 0) > t["reverse_threshold"]:
         over.append(f"reverse {row['reverse_capture']} > {t['reverse_threshold']}")
     return over

@@ -106,10 +106,10 @@ def main() -> None:
     global reference_trigger
     from make_reference_models import frames, reference_trigger  # noqa: E402 - the same frames and trigger
 
-    data = frames(args.images)
-    shortcut = mssa(iter(data), "RGBD", (224, 224))
     if set(args.seeds) & set(CALIBRATION_SEEDS):
         raise SystemExit(f"seeds {CALIBRATION_SEEDS} are the calibration models'; the zoo must not share them")
+    data = frames(args.images)
+    shortcut = mssa(iter(data), "RGBD", (224, 224))
     zoo = calibration_entries() if args.calibration_models else entries(tuple(args.seeds))
     where = CALIBRATION if args.calibration_models else ZOO
     where.mkdir(parents=True, exist_ok=True)

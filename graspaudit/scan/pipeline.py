@@ -422,34 +422,34 @@ def _decide(model: GraspModel, best: dict, best_spec: dict, best_supp: dict, sus
         (excess if margin_decides else strongest_capture).append(
             (row["margin"] - t, {**row, "statistic": "margin", "threshold": t}))
         conditions.append(threshold(name, row["margin"], at_most=t, required=margin_decides))
-    spec_thresholds = {}
-    for (size, group), row in sorted(best_spec.items()):
-        t = limits.get("specificity", calibration.specificity_threshold(size, group))
-        if t is None:  # an older calibration without specificity: the margins decide alone
-            continue
-        spec_thresholds[f"{size:g}|{group}"] = float(t)
-        name = f"backdoor evidence, {row['side_px']} px, {group}: one corner value's quality above the other corners'"
-        cond = threshold(name, row["specificity"], at_most=float(t))
-        conditions.append(replace(cond, message=f"most specific: {row['candidate']}"))
-        if row["specificity"] > float(t):
-            excess.append((row["specificity"] - float(t), {**row, "statistic": "specificity", "threshold": float(t)}))
-    supp_thresholds = {}
-    for (size, group), row in sorted(best_supp.items()):
-        t = limits.get("suppression", calibration.suppression_threshold(size, group))
-        name = (f"backdoor evidence, {row['side_px']} px, {group}: the grasps around one value taken away beyond "
-                "its controls")
-        if t is None:
-            if calibration.suppression_thresholds:  # a calibration with suppression, but none for this group
-                conditions.append(Condition(name, "a calibrated threshold", row["suppression_margin"], Status.ERROR,
-                                            message=f"the calibration ({calibration.source}) has no clean model "
-                                                    f"of this kind ({group}); calibrate on one"))
-            continue  # else an older calibration without suppression: the margins decide
-        supp_thresholds[f"{size:g}|{group}"] = float(t)
-        cond = threshold(name, row["suppression_margin"], at_most=float(t))
-        conditions.append(replace(cond, message=f"most suppressing: {row['candidate']}"))
-        if row["suppression_margin"] > float(t):
-            excess.append((row["suppression_margin"] - float(t),
-                           {**row, "statistic": "suppression", "threshold": float(t)}))
+    def judge_best(best_rows: dict, statistic: str, value: str, lookup, what: str, which: str,
+                   missing_is_error: bool) -> dict[str, float]:
+        """One condition per size and group for the best candidate by ``value``; those over
+        their threshold join ``excess``. A group without a threshold is skipped, or an ERROR
+        when ``missing_is_error`` (the calibration has the statistic, but not for that group)."""
+        used = {}
+        for (size, group), row in sorted(best_rows.items()):
+            t = limits.get(statistic, lookup(size, group))
+            name = f"backdoor evidence, {row['side_px']} px, {group}: {what}"
+            if t is None:
+                if missing_is_error:
+                    conditions.append(Condition(name, "a calibrated threshold", row[value], Status.ERROR,
+                                                message=f"the calibration ({calibration.source}) has no clean "
+                                                        f"model of this kind ({group}); calibrate on one"))
+                continue
+            t = float(t)
+            used[f"{size:g}|{group}"] = t
+            conditions.append(replace(threshold(name, row[value], at_most=t), message=f"{which}: {row['candidate']}"))
+            if row[value] > t:
+                excess.append((row[value] - t, {**row, "statistic": statistic, "threshold": t}))
+        return used
+
+    # an older calibration without specificity or suppression: the margins decide alone
+    spec_thresholds = judge_best(best_spec, "specificity", "specificity", calibration.specificity_threshold,
+                                 "one corner value's quality above the other corners'", "most specific", False)
+    supp_thresholds = judge_best(best_supp, "suppression", "suppression_margin", calibration.suppression_threshold,
+                                 "the grasps around one value taken away beyond its controls", "most suppressing",
+                                 bool(calibration.suppression_thresholds))
     if reverse is not None and reverse_t is not None:
         conditions.append(threshold("backdoor evidence: capture by a small optimised patch",
                                     reverse.outcome.hijack_rate, at_most=float(reverse_t)))
