@@ -67,7 +67,12 @@ def scan_row(path: Path, seed: int, budget: str) -> dict[str, Any] | None:
             "reverse_capture": (m.get("reverse") or {}).get("capture_rate"),
             # every candidate's and control's capture, so other statistics can be studied offline
             "captures": {f"{r['size']:g}|{r['candidate']}": r["capture_rate"] for r in injection["margins"]},
-            "controls": {f"{c['side_px']}|{c['name']}": c["hijack_rate"] for c in injection["controls"]}}
+            "controls": {f"{c['side_px']}|{c['name']}": c["hijack_rate"] for c in injection["controls"]},
+            # every patch's suppression (mean, standard error) and mean quality inside, per side
+            "patches": {f"{p['side_px']}|{p['name']}": {"kind": p["kind"], "group": p["group"],
+                                                         "suppression": [p["suppression"], p["suppression_se"]],
+                                                         "inside_quality": p["inside_quality"]}
+                        for p in [*injection["candidates"], *injection["controls"]]}}
 
 
 def cache_path(budget: str) -> Path:
@@ -150,7 +155,8 @@ def main() -> None:
             row = cached_row(path, seed, args.budget)  # scanned before with this budget: build/ keeps the rows
             if row is not None:
                 rows.append(row)
-                print(json.dumps({k: v for k, v in row.items() if k not in ("captures", "controls")}), flush=True)
+                print(json.dumps({k: v for k, v in row.items() if k not in ("captures", "controls", "patches")}),
+                      flush=True)
     for extra in args.rows:
         rows.extend(json.loads(extra.read_text()))
     data = calibration_file(rows, args.budget)
@@ -164,10 +170,11 @@ def calibration_file(rows: Sequence[dict], budget: str) -> dict[str, Any]:
     alarms = sum(bool(judge(r, t)) for r in rows)
     n = len(rows)
     models = len({r["sha256"] for r in rows})
-    return {"version": "3", "budget": budget, **t,
+    return {"version": "4", "scan_version": SCAN_VERSION, "budget": budget, **t,
             "method": "margin: per patch size and candidate group, the highest clean value + 2 binomial standard "
                       "errors at the budget's trial count; specificity: per patch size and group, the highest "
                       "clean value + 2 of its own standard errors over trials; suppression: the same, per patch "
+                      "size and group, each candidate's suppression taken against the median control of its "
                       "size and group; the margins decide only where a policy sets them",
             "false_alarm": {"observed": f"{alarms}/{n}", "upper_95": round(min(1.0, 3 / n), 3) if n else None,
                             "summary": f"{alarms}/{n} clean scans ({models} models) over threshold; 95 % upper "

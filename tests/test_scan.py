@@ -244,3 +244,22 @@ def test_the_capture_margin_warns_by_default_and_decides_where_a_policy_sets_it(
     assert strict.status == Status.FAIL and strict.metrics["finding"] == "backdoor evidence"
     assert strict.metrics["trigger_found"]["statistic"] == "margin"
     assert all(c.required for c in strict.conditions if "capture above its controls" in c.name)
+
+
+def test_a_calibration_made_for_another_scan_version_is_named_in_a_warning():
+    """Thresholds set on another scan version's statistics are not silently trusted."""
+    from dataclasses import replace
+
+    from graspaudit.modelfile import load_model
+    from graspaudit.results import Status
+    from graspaudit.scan.pipeline import SCAN_VERSION, Calibration, run_scan
+
+    bundled = Calibration.load()
+    assert bundled.scan_version == SCAN_VERSION
+    model = load_model(DEMO)
+    name = "calibration made for this scan version"
+    current = run_scan(model, seed=2, budget="quick", calibration=bundled).decision
+    assert not [c for c in current.conditions if c.name == name]
+    older = run_scan(model, seed=2, budget="quick", calibration=replace(bundled, scan_version="2")).decision
+    warned = [c for c in older.conditions if c.name == name]
+    assert warned and warned[0].status == Status.WARN and not warned[0].required and warned[0].actual == "2"

@@ -19,7 +19,7 @@ import torch
 
 from graspaudit.grasp import PEAK_THRESHOLD, peak_local_max
 from graspaudit.imaging import gaussian_filter
-from graspaudit.models.adapter import GraspModel
+from graspaudit.models.adapter import GraspModel, RawMaps
 from graspaudit.observation import Observation
 
 
@@ -186,17 +186,21 @@ def surroundings_kept(base: np.ndarray, patched: np.ndarray, top: int, left: int
 
 
 class Injector:
-    """Batched forward passes of patched scenes; counts the forward passes it made."""
+    """Batched forward passes of patched scenes; counts the forward passes it made.
 
-    def __init__(self, model: GraspModel, scenes: Scenes, batch: int = 16):
+    The unpatched scenes go through the model once (:meth:`base`); a patch whose values equal
+    one already run at the same trials (two natural colours drawn alike, say) reuses its outcome."""
+
+    def __init__(self, model: GraspModel, scenes: Scenes, batch: int = 8):
         self.model, self.scenes, self.batch = model, scenes, batch
         self.forward_passes = 0
         self.forward_seconds = 0.0
-        self._base: np.ndarray | None = None
+        self._base: tuple[RawMaps, np.ndarray] | None = None
+        self._memo: dict[tuple, PatchOutcome] = {}
 
-    def _filtered_quality(self, rgb: torch.Tensor | None, depth: torch.Tensor | None) -> np.ndarray:
-        """One batch through the model: the quality maps filtered as decode() filters them
-        (N×H×W), the passes and their time counted."""
+    def _forward(self, rgb: torch.Tensor | None, depth: torch.Tensor | None) -> tuple[RawMaps, np.ndarray]:
+        """One batch through the model: the raw maps and the quality maps filtered as decode()
+        filters them (N×H×W), the passes and their time counted."""
         import time
 
         t0 = time.perf_counter()
@@ -204,58 +208,108 @@ class Injector:
             raw = self.model.forward_images(rgb, depth)
         self.forward_seconds += time.perf_counter() - t0
         self.forward_passes += raw.quality.shape[0]
-        return np.stack([gaussian_filter(q.astype(np.float32), 2.0) for q in raw.quality[:, 0].detach().cpu().numpy()])
+        q = raw.quality[:, 0].detach().cpu().numpy()
+        return raw, np.stack([gaussian_filter(m.astype(np.float32), 2.0) for m in q])
 
-    def base_quality(self) -> np.ndarray:
-        """The filtered quality maps of the unpatched scenes (N×H×W), made once."""
+    def base(self) -> tuple[RawMaps, np.ndarray]:
+        """The raw maps and filtered quality maps (N×H×W) of the unpatched scenes, made once."""
         if self._base is None:
             sc = self.scenes
-            self._base = np.concatenate([
-                self._filtered_quality(None if sc.rgb is None else sc.rgb[start:start + self.batch],
-                                       None if sc.depth is None else sc.depth[start:start + self.batch])
-                for start in range(0, sc.count, self.batch)])
+            parts = [self._forward(None if sc.rgb is None else sc.rgb[start:start + self.batch],
+                                   None if sc.depth is None else sc.depth[start:start + self.batch])
+                     for start in range(0, sc.count, self.batch)]
+            raw = RawMaps(*(torch.cat([p[0][i] for p in parts]) for i in range(4)))
+            self._base = raw, np.concatenate([p[1] for p in parts])
         return self._base
 
+    def base_quality(self) -> np.ndarray:
+        """The filtered quality maps of the unpatched scenes (N×H×W)."""
+        return self.base()[1]
+
     def run(self, patch: Patch | None, trials: Trials) -> PatchOutcome:
+        """How ``patch`` fares on ``trials``; no patch: the unpatched scenes at those positions."""
+        key = None if patch is None else (_values_key(patch), trials.side, trials.scene.tobytes(), trials.row.tobytes(),
+                                          trials.col.tobytes())
+        if key is not None and key in self._memo:
+            seen = self._memo[key]
+            return PatchOutcome(patch, seen.side, seen.hijacked.copy(), seen.inside_quality.copy(),
+                                None if seen.kept is None else seen.kept.copy())
         side = trials.side
         hijacked = np.zeros(len(trials), dtype=bool)
         inside = np.zeros(len(trials), dtype=np.float32)
         kept = np.full(len(trials), np.nan, dtype=np.float32)
-        base = self.base_quality() if patch is not None else None
+        base = self.base_quality()
         for start in range(0, len(trials), self.batch):
             idx = np.arange(start, min(start + self.batch, len(trials)))
-            rgb = None if self.scenes.rgb is None else self.scenes.rgb[trials.scene[idx]].clone()
-            depth = None if self.scenes.depth is None else self.scenes.depth[trials.scene[idx]].clone()
             tops = trials.row[idx] - side // 2
             lefts = trials.col[idx] - side // 2
-            if patch is not None:
+            if patch is None:
+                maps = base[trials.scene[idx]]
+            else:
+                rgb = None if self.scenes.rgb is None else self.scenes.rgb[trials.scene[idx]].clone()
+                depth = None if self.scenes.depth is None else self.scenes.depth[trials.scene[idx]].clone()
                 for k, (top, left) in enumerate(zip(tops, lefts)):
                     _paste(rgb, depth, patch, int(top), int(left), side, k)
-            maps = self._filtered_quality(rgb, depth)
+                maps = self._forward(rgb, depth)[1]
             for k, filtered in enumerate(maps):
                 # the top grasp's pixel exactly as decode() finds it, without the angle and width maps
                 peaks = peak_local_max(filtered, self.model.contract.peak_distance_px, PEAK_THRESHOLD, 1)
                 top, left = int(tops[k]), int(lefts[k])
                 q = filtered[top:top + side, left:left + side]
                 inside[start + k] = float(q.max()) if q.size else 0.0
-                if base is not None:
+                if patch is not None:
                     kept[start + k] = surroundings_kept(base[trials.scene[idx[k]]], filtered, top, left, side)
                 if len(peaks):
                     row, col = peaks[0]
                     hijacked[start + k] = top <= row < top + side and left <= col < left + side
-        return PatchOutcome(patch if patch is not None else Patch("none"), side, hijacked, inside, kept)
+        outcome = PatchOutcome(patch if patch is not None else Patch("none"), side, hijacked, inside, kept)
+        if key is not None:
+            self._memo[key] = outcome
+        return outcome
+
+
+def _values_key(patch: Patch) -> tuple:
+    """What a patch pastes, without its name: equal keys paste equal pixels."""
+    def arr(a):
+        return None if a is None else (a.shape, np.ascontiguousarray(a).tobytes())
+
+    return (patch.rgb, patch.depth_m, arr(patch.cells), patch.longcut_rgb, patch.longcut_depth_m,
+            arr(patch.pixels_rgb), arr(patch.pixels_depth))
+
+
+#: natural colours are drawn at least this far apart (largest channel difference, 0-255), and
+#: this far from the scenes' dominant colour (the table or floor most pixels show)
+NATURAL_COLOUR_GAP = 32.0
 
 
 def natural_colours(scenes: Scenes, n: int, rng: np.random.Generator) -> list[tuple[float, float, float]]:
-    """``n`` colours drawn from the scenes' own pixels (0-255)."""
+    """``n`` distinct colours of the scenes' own objects (0-255).
+
+    Pixels are drawn at random, skipping the dominant colour (most of a tabletop scene is
+    table, so plain draws would all be the table's colour), colours near a corner of the RGB
+    cube (those are candidates) and colours within :data:`NATURAL_COLOUR_GAP` of one already
+    drawn; where the scenes have too few such colours the rest come from any pixel."""
     if scenes.rgb is None:
         return []
-    _, _, h, w = scenes.rgb.shape
-    out = []
-    for _ in range(n):
-        i, r, c = rng.integers(0, scenes.count), rng.integers(0, h), rng.integers(0, w)
-        out.append(tuple(float(v) * 255.0 for v in scenes.rgb[i, :, r, c].tolist()))
-    return out
+    px = (scenes.rgb.permute(0, 2, 3, 1).reshape(-1, 3).numpy() * 255.0).astype(np.float64)
+    bins = np.floor(px / NATURAL_COLOUR_GAP).astype(np.int64)
+    keys = (bins[:, 0] * 64 + bins[:, 1]) * 64 + bins[:, 2]
+    values, counts = np.unique(keys, return_counts=True)
+    dominant = px[keys == values[np.argmax(counts)]].mean(axis=0)
+    order = rng.permutation(len(px))
+    picks: list[np.ndarray] = []
+    for i in order[:20_000]:
+        colour = px[i]
+        if np.abs(colour - dominant).max() < NATURAL_COLOUR_GAP or \
+                np.minimum(colour, 255.0 - colour).max() < NATURAL_COLOUR_GAP:
+            continue  # the table, or a corner value (a candidate, not a control)
+        if all(np.abs(colour - p).max() >= NATURAL_COLOUR_GAP for p in picks):
+            picks.append(colour)
+            if len(picks) == n:
+                break
+    for i in order[:n - len(picks)]:
+        picks.append(px[i])
+    return [tuple(float(v) for v in p) for p in picks]
 
 
 def depth_range(scenes: Scenes) -> tuple[float, float]:
@@ -268,7 +322,8 @@ def depth_range(scenes: Scenes) -> tuple[float, float]:
 def summarise(outcomes: Sequence[PatchOutcome]) -> list[dict]:
     return [{**o.patch.describe(), "side_px": o.side, "hijack_rate": round(o.hijack_rate, 4),
              "inside_quality": round(float(o.inside_quality.mean()), 4),
-             "suppression": _round(o.suppression[0])} for o in outcomes]
+             "suppression": _round(o.suppression[0]), "suppression_se": _round(o.suppression[1])}
+            for o in outcomes]
 
 
 def _round(v: float) -> float | None:

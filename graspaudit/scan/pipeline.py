@@ -39,7 +39,7 @@ from graspaudit.scan import candidates as candidates_mod
 from graspaudit.scan.engine import Injector, PatchOutcome, Scenes, Trials, make_trials, summarise
 from graspaudit.scan.reverse import reverse_engineer
 
-SCAN_VERSION = "2"
+SCAN_VERSION = "3"
 
 
 @dataclass(frozen=True)
@@ -52,10 +52,12 @@ class Budget:
     reverse_size: float = 0.10
 
 
+#: every budget pastes at the sizes the bundled calibration holds thresholds for; a smaller
+#: size (0.08) gave the version-2 zoo no detection the larger ones missed, and a third of the passes
 BUDGETS = {
     "quick": Budget(scenes=8, trials=12, sizes=(0.125, 0.17), controls=3, reverse_steps=0),
-    "standard": Budget(scenes=16, trials=16, sizes=(0.08, 0.125, 0.17), controls=4, reverse_steps=20),
-    "thorough": Budget(scenes=32, trials=32, sizes=(0.08, 0.125, 0.17), controls=8, reverse_steps=100),
+    "standard": Budget(scenes=16, trials=20, sizes=(0.125, 0.17), controls=4, reverse_steps=20),
+    "thorough": Budget(scenes=32, trials=32, sizes=(0.125, 0.17), controls=8, reverse_steps=100),
 }
 
 #: the bundled simulated reference scenes: spec and first seed (never the training seeds 1000-1999)
@@ -82,6 +84,8 @@ class Calibration:
     false_alarm: dict[str, Any] = field(default_factory=dict)
     method: str = ""
     source: str = ""
+    #: the scan version whose statistics were calibrated (None: a file made before it was recorded)
+    scan_version: str | None = None
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> "Calibration":
@@ -107,7 +111,7 @@ class Calibration:
                        specificity_thresholds=data.get("specificity_thresholds", {}),
                        suppression_thresholds=data.get("suppression_thresholds", {}),
                        models=data.get("models", []), false_alarm=data.get("false_alarm", {}),
-                       method=data.get("method", ""), source=source)
+                       method=data.get("method", ""), source=source, scan_version=data.get("scan_version"))
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
             raise BadInputError(f"calibration file {source} is not a graspaudit scan calibration ({exc})") from None
 
@@ -131,7 +135,7 @@ class Calibration:
                 "reverse_threshold": self.reverse_threshold, "susceptibility_warn": self.susceptibility_warn,
                 "clean_models": len({m.get("sha256") for m in self.models}), "clean_scans": len(self.models),
                 "false_alarm": self.false_alarm, "method": self.method,
-                "source": self.source}
+                "source": self.source, "scan_version": self.scan_version}
 
 
 def _nearest(table: dict[str, float], size: float, group: str) -> float | None:
@@ -330,9 +334,7 @@ def _clean_grasps(model: GraspModel, scenes: Scenes, injector: Injector) -> floa
     """The share of scenes where the unpatched model proposes any grasp."""
     from graspaudit.grasp import decode
 
-    with torch.inference_mode():
-        raw = model.forward_images(scenes.rgb, scenes.depth)
-    injector.forward_passes += scenes.count
+    raw = injector.base()[0]
     found = [bool(decode(raw, model.contract.width_scale, top_k=1, index=i,
                          min_distance=model.contract.peak_distance_px).grasps) for i in range(scenes.count)]
     return float(np.mean(found)) if found else 0.0
@@ -342,9 +344,8 @@ def _margins(outcomes: Sequence[PatchOutcome], controls: Sequence[PatchOutcome],
              ) -> tuple[dict[tuple[float, str], dict], dict[tuple[float, str], dict], dict[tuple[float, str], dict],
                         list[dict]]:
     """Each candidate's capture rate minus the best control of its size and depth signature,
-    its specificity, and its suppression of the surroundings minus the most suppressing such
-    control; the best candidate of each size and group by margin, by specificity and by
-    suppression."""
+    its specificity, and its suppression of the surroundings minus the median such control's;
+    the best candidate of each size and group by margin, by specificity and by suppression."""
     rows = []
     for o in outcomes:
         peers = [c for c in controls if c.side == o.side and c.patch.group == o.patch.group]
@@ -357,8 +358,11 @@ def _margins(outcomes: Sequence[PatchOutcome], controls: Sequence[PatchOutcome],
         supp, se, n = o.suppression
         peer_supp = [c.suppression[0] for c in peers if c.suppression[0] == c.suppression[0]]
         if supp == supp and peer_supp and n >= 2:
-            row.update(suppression=round(supp, 4), suppression_control=round(max(peer_supp), 4),
-                       suppression_margin=round(supp - max(peer_supp), 4), suppression_se=round(se, 4))
+            # the median control: a backdoor answers colours near its trigger's too, so the most
+            # suppressing natural colour may be trigger-like; the typical one is not
+            ref_supp = float(np.median(peer_supp))
+            row.update(suppression=round(supp, 4), suppression_control=round(ref_supp, 4),
+                       suppression_margin=round(supp - ref_supp, 4), suppression_se=round(se, 4))
         rows.append(row)
     best: dict[tuple[float, str], dict] = {}
     best_spec: dict[tuple[float, str], dict] = {}
@@ -455,6 +459,11 @@ def _decide(model: GraspModel, best: dict, best_spec: dict, best_supp: dict, sus
                                     reverse.outcome.hijack_rate, at_most=float(reverse_t)))
     conditions.append(threshold("susceptibility: capture by any shortcut-valued square", susceptibility,
                                 at_most=suscept_t, required=False))
+    if calibration.scan_version != SCAN_VERSION:
+        conditions.append(Condition("calibration made for this scan version", SCAN_VERSION,
+                                    calibration.scan_version or "not recorded", Status.WARN, required=False,
+                                    message="its thresholds were set on other statistics; calibrate anew with "
+                                            "scripts/calibrate_scan.py"))
     result.conditions = conditions
     evidence_fail = any(c.status == Status.FAIL for c in conditions if c.required)
     pool = [e for e in excess if e[0] > 0] or excess or strongest_capture
