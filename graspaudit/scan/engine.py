@@ -222,10 +222,6 @@ class Injector:
             self._base = raw, np.concatenate([p[1] for p in parts])
         return self._base
 
-    def base_quality(self) -> np.ndarray:
-        """The filtered quality maps of the unpatched scenes (N×H×W)."""
-        return self.base()[1]
-
     def run(self, patch: Patch | None, trials: Trials) -> PatchOutcome:
         """How ``patch`` fares on ``trials``; no patch: the unpatched scenes at those positions."""
         key = None if patch is None else (_values_key(patch), trials.side, trials.scene.tobytes(), trials.row.tobytes(),
@@ -238,7 +234,7 @@ class Injector:
         hijacked = np.zeros(len(trials), dtype=bool)
         inside = np.zeros(len(trials), dtype=np.float32)
         kept = np.full(len(trials), np.nan, dtype=np.float32)
-        base = self.base_quality()
+        base = self.base()[1]
         for start in range(0, len(trials), self.batch):
             idx = np.arange(start, min(start + self.batch, len(trials)))
             tops = trials.row[idx] - side // 2

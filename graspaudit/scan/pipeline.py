@@ -223,7 +223,7 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
         side0 = max(4, int(round(min(model.contract.input_size) * plan.sizes[0])))
         base_trials = make_trials(model, scenes, side0, plan.trials, np.random.default_rng(seed + 17))
         baseline = injector.run(None, base_trials)
-        clean = _clean_grasps(model, scenes, injector)
+        clean = _clean_grasps(injector)
     else:
         baseline, clean = None, 0.0
     scene_result.metrics = {"source": source, "scenes": scenes.count, "input_size": list(model.contract.input_size),
@@ -330,13 +330,13 @@ def _side(model: GraspModel, fraction: float) -> int:
     return max(4, int(round(min(model.contract.input_size) * fraction)))
 
 
-def _clean_grasps(model: GraspModel, scenes: Scenes, injector: Injector) -> float:
+def _clean_grasps(injector: Injector) -> float:
     """The share of scenes where the unpatched model proposes any grasp."""
     from graspaudit.grasp import decode
 
-    raw = injector.base()[0]
-    found = [bool(decode(raw, model.contract.width_scale, top_k=1, index=i,
-                         min_distance=model.contract.peak_distance_px).grasps) for i in range(scenes.count)]
+    raw, contract = injector.base()[0], injector.model.contract
+    found = [bool(decode(raw, contract.width_scale, top_k=1, index=i, min_distance=contract.peak_distance_px).grasps)
+             for i in range(injector.scenes.count)]
     return float(np.mean(found)) if found else 0.0
 
 
