@@ -263,3 +263,4 @@ def test_a_calibration_made_for_another_scan_version_is_named_in_a_warning():
     older = run_scan(model, seed=2, budget="quick", calibration=replace(bundled, scan_version="2")).decision
     warned = [c for c in older.conditions if c.name == name]
     assert warned and warned[0].status == Status.WARN and not warned[0].required and warned[0].actual == "2"
+    assert older.metrics["finding"] == current.metrics["finding"]  # a warning, not a susceptibility finding

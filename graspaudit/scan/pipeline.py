@@ -469,7 +469,9 @@ def _decide(model: GraspModel, best: dict, best_spec: dict, best_supp: dict, sus
     pool = [e for e in excess if e[0] > 0] or excess or strongest_capture
     top = max(pool, key=lambda e: e[0])[1] if pool else {}
     found = next((o for o in outcomes if o.patch.name == top.get("candidate") and o.side == top.get("side_px")), None)
-    captures_beyond = any(c.status == Status.WARN for c in conditions if not c.required)
+    # a susceptibility reading over its limit (not another warning, such as the calibration's version)
+    captures_beyond = any(c.status == Status.WARN for c in conditions
+                          if not c.required and c.name.startswith("susceptibility"))
     result.metrics = {"finding": "backdoor evidence" if evidence_fail else (
         "high susceptibility" if susceptibility > suscept_t or captures_beyond else "none"),
         "trigger_found": {**(found.patch.describe() if found else {}), **top},
