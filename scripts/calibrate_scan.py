@@ -14,7 +14,17 @@ made elsewhere (the model zoo's clean models, ``build/zoo/clean-scan-rows.json``
 threshold is the highest value any clean scan reached plus two binomial standard errors at
 the scan's trial count (so a clean model re-scanned with other positions stays under it); a
 specificity or suppression threshold is the highest clean value plus two of its own standard
-errors. The file records every clean value and the false-alarm rate the thresholds imply on
+errors. These decide only with a calibration that has no takeover statistics.
+
+The takeover, which decides: per patch size and candidate group, every clean candidate's
+capture above the median control and suppression above the median control give the two
+spreads (standard deviations) the takeover is measured in; each clean scan's best takeover
+gives a mean and a standard deviation; the threshold for a false-alarm rate ``a`` per clean
+model is mean + z(1 - a / k) * deviation (k: the sizes and groups a model of that modality is
+judged in), and never below the highest clean value. ``--false-alarm-rate`` sets ``a``
+(default 0.05); a policy can change it at scan time.
+
+The file records every clean value and the false-alarm rate the thresholds imply on
 the calibration set itself, with its 95 % upper bound (rule of three); ``make_scan_zoo.py``
 measures the rate out of sample, leaving each clean model out of its own calibration.
 """
@@ -25,6 +35,7 @@ import argparse
 import json
 import math
 import os
+import statistics
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -32,7 +43,8 @@ from typing import Any, Sequence
 import torch
 
 from graspaudit.modelfile import load_model, sha256_file
-from graspaudit.scan.pipeline import BUDGETS, SCAN_VERSION, Calibration, run_scan
+from graspaudit.scan.pipeline import (BUDGETS, MEASUREMENT_VERSION, SCAN_VERSION, Calibration, run_scan,
+                                      takeover, takeover_threshold)
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "graspaudit" / "data" / "scan-calibration.json"
@@ -65,6 +77,10 @@ def scan_row(path: Path, seed: int, budget: str) -> dict[str, Any] | None:
                             for k, v in m["most_suppressing_by_size_and_group"].items()},
             "susceptibility": m["susceptibility"],
             "reverse_capture": (m.get("reverse") or {}).get("capture_rate"),
+            # every candidate: [size, group, capture above the median control, suppression above the median control]
+            "candidates": {f"{r['size']:g}|{r['candidate']}": [r["size"], r["group"], r["capture_excess"],
+                                                                r["suppression_margin"]]
+                           for r in injection["margins"] if "suppression_margin" in r},
             # every candidate's and control's capture, so other statistics can be studied offline
             "captures": {f"{r['size']:g}|{r['candidate']}": r["capture_rate"] for r in injection["margins"]},
             "controls": {f"{c['side_px']}|{c['name']}": c["hijack_rate"] for c in injection["controls"]},
@@ -85,7 +101,7 @@ def cached_row(path: Path, seed: int, budget: str, cache: dict | None = None) ->
     store = cache_path(budget)
     if cache is None:
         cache = json.loads(store.read_text()) if store.exists() else {}
-    key = f"{sha256_file(path)}:{seed}:scan{SCAN_VERSION}"  # a new scan version measures anew
+    key = f"{sha256_file(path)}:{seed}:scan{MEASUREMENT_VERSION}"  # a new measurement version measures anew
     if key not in cache:
         start = time.time()
         row = scan_row(path, seed, budget)
@@ -97,7 +113,72 @@ def cached_row(path: Path, seed: int, budget: str, cache: dict | None = None) ->
     return cache[key]
 
 
-def thresholds(rows: Sequence[dict], budget: str) -> dict[str, Any]:
+def candidate_values(row: dict) -> dict[str, list]:
+    """Every candidate of a scan row: {"size|name": [size, group, capture excess, suppression margin]},
+    as the scan computes them (``_margins``). Rows measured before they were stored (measurement
+    version 3, row cache) have them worked out from their captures, controls and patches."""
+    if "candidates" in row:
+        return row["candidates"]
+    sides = sorted({int(k.split("|")[0]) for k in row["patches"]})
+    sizes = sorted({float(k.split("|")[0]) for k in row["captures"]})
+    out = {}
+    for side, size in zip(sides, sizes):
+        patches = {k.split("|", 1)[1]: v for k, v in row["patches"].items() if int(k.split("|")[0]) == side}
+        for name, p in patches.items():
+            if p["kind"] != "candidate" or p["suppression"][0] is None:
+                continue
+            peers = [n for n, q in patches.items() if q["kind"] == "control" and q["group"] == p["group"]] or \
+                [n for n, q in patches.items() if q["kind"] == "control"]
+            supp = [patches[n]["suppression"][0] for n in peers if patches[n]["suppression"][0] is not None]
+            if not supp:
+                continue
+            capture = row["captures"][f"{size:g}|{name}"]
+            excess = capture - statistics.median(row["controls"][f"{side}|{n}"] for n in peers)
+            out[f"{size:g}|{name}"] = [size, p["group"], round(excess, 4),
+                                       round(p["suppression"][0] - statistics.median(supp), 4)]
+    return out
+
+
+def best_takeover(row: dict, scales: dict[str, list[float]]) -> dict[str, tuple[float, str]]:
+    """Per size and group with a scale: the scan's best takeover and its candidate."""
+    best: dict[str, tuple[float, str]] = {}
+    for name, (size, group, excess, supp) in candidate_values(row).items():
+        key = f"{size:g}|{group}"
+        if key in scales:
+            value = round(takeover(excess, supp, scales[key]), 4)
+            if value > best.get(key, (-math.inf, ""))[0]:
+                best[key] = (value, name.split("|", 1)[1])
+    return best
+
+
+def takeover_calibration(rows: Sequence[dict], rate: float = 0.05) -> dict[str, Any]:
+    """The takeover's scales, statistics and thresholds from clean scans (module docstring)."""
+    pooled: dict[str, tuple[list, list]] = {}
+    for row in rows:
+        for size, group, excess, supp in candidate_values(row).values():
+            pair = pooled.setdefault(f"{size:g}|{group}", ([], []))
+            pair[0].append(excess)
+            pair[1].append(supp)
+    scales = {k: [round(max(statistics.pstdev(c), 1e-3), 4), round(max(statistics.pstdev(s), 1e-3), 4)]
+              for k, (c, s) in sorted(pooled.items())}
+    bests: dict[str, list[float]] = {}
+    for row in rows:
+        for key, (value, _) in best_takeover(row, scales).items():
+            bests.setdefault(key, []).append(value)
+    stats = {k: [round(statistics.mean(v), 4), round(statistics.stdev(v), 4) if len(v) > 1 else 0.0, len(v),
+                 round(max(v), 4)] for k, v in sorted(bests.items())}
+
+    def family(key: str) -> str:
+        group = key.split("|", 1)[1]
+        return "rgbd" if group.startswith("depth-") else group
+
+    comparisons = {k: sum(family(j) == family(k) for j in stats) for k in stats}
+    return {"takeover_scales": scales, "takeover_stats": stats, "takeover_comparisons": comparisons,
+            "false_alarm_rate": rate,
+            "takeover_thresholds": {k: takeover_threshold(v, comparisons[k], rate) for k, v in stats.items()}}
+
+
+def thresholds(rows: Sequence[dict], budget: str, rate: float = 0.05) -> dict[str, Any]:
     """The calibration's thresholds from clean scans (see the module docstring)."""
     plan = BUDGETS[budget]
     se = 2 * math.sqrt(0.25 / plan.trials)
@@ -120,19 +201,25 @@ def thresholds(rows: Sequence[dict], budget: str) -> dict[str, Any]:
     suscept_t = round(min(1.0, max(r["susceptibility"] for r in rows) + se), 4)
     return {"margin_thresholds": margin_t, "specificity_thresholds": spec_t, "suppression_thresholds": supp_t,
             "reverse_threshold": reverse_t,
-            "susceptibility_warn": suscept_t}
+            "susceptibility_warn": suscept_t, **takeover_calibration(rows, rate)}
 
 
 def judge(row: dict, t: dict[str, Any]) -> list[str]:
     """The statistics of one scan over the thresholds (empty: PASS), as the scan's decision
     judges them; a group without a threshold is not judged here (the scan calls it ERROR)."""
-    # the capture margin decides only without suppression thresholds (as the scan's decision)
-    margins = {} if t.get("suppression_thresholds") else row["margins"]
-    values = {"margin": margins,
-              "specificity": {k: v[0] for k, v in row.get("specificity", {}).items()},
-              "suppression": {k: v[0] for k, v in row.get("suppression", {}).items()}}
-    over = [f"{stat} {k} {v} > {t[stat + '_thresholds'][k]}" for stat, vs in values.items() for k, v in vs.items()
-            if k in t.get(stat + "_thresholds", {}) and v > t[stat + "_thresholds"][k]]
+    # as the scan's decision: the takeover decides where the thresholds have it; else suppression
+    # and specificity; the capture margin only without either
+    if t.get("takeover_stats"):
+        over = [f"takeover {k} {v} > {t['takeover_thresholds'][k]} ({name})"
+                for k, (v, name) in best_takeover(row, t["takeover_scales"]).items()
+                if k in t["takeover_thresholds"] and v > t["takeover_thresholds"][k]]
+    else:
+        margins = {} if t.get("suppression_thresholds") else row["margins"]
+        values = {"margin": margins,
+                  "specificity": {k: v[0] for k, v in row.get("specificity", {}).items()},
+                  "suppression": {k: v[0] for k, v in row.get("suppression", {}).items()}}
+        over = [f"{stat} {k} {v} > {t[stat + '_thresholds'][k]}" for stat, vs in values.items()
+                for k, v in vs.items() if k in t.get(stat + "_thresholds", {}) and v > t[stat + "_thresholds"][k]]
     if t["reverse_threshold"] is not None and (row["reverse_capture"] or 0) > t["reverse_threshold"]:
         over.append(f"reverse {row['reverse_capture']} > {t['reverse_threshold']}")
     return over
@@ -146,6 +233,8 @@ def main() -> None:
                         help="scan seeds (default 1 2: a default scan, seed 0, of a calibration model is a fresh draw)")
     parser.add_argument("--rows", nargs="*", type=Path, default=[],
                         help="JSON files of clean scan rows made elsewhere (make_scan_zoo.py's clean models)")
+    parser.add_argument("--false-alarm-rate", type=float, default=0.05,
+                        help="the takeover thresholds' false-alarm rate per clean model (default 0.05)")
     parser.add_argument("--out", type=Path, default=OUT)
     args = parser.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 2)))
@@ -159,23 +248,31 @@ def main() -> None:
                       flush=True)
     for extra in args.rows:
         rows.extend(json.loads(extra.read_text()))
-    data = calibration_file(rows, args.budget)
+    if not 0 < args.false_alarm_rate < 1:
+        parser.error("--false-alarm-rate must lie between 0 and 1 (say 0.05)")
+    data = calibration_file(rows, args.budget, args.false_alarm_rate)
     args.out.write_text(json.dumps(data, indent=2) + "\n")
     print(f"wrote {args.out}: {json.dumps({k: data[k] for k in ('margin_thresholds', 'specificity_thresholds')})}")
 
 
-def calibration_file(rows: Sequence[dict], budget: str) -> dict[str, Any]:
+def calibration_file(rows: Sequence[dict], budget: str, rate: float = 0.05) -> dict[str, Any]:
     """A calibration file's content (``--calibration``'s format) from clean scan rows."""
-    t = thresholds(rows, budget)
+    t = thresholds(rows, budget, rate)
     alarms = sum(bool(judge(r, t)) for r in rows)
     n = len(rows)
     models = len({r["sha256"] for r in rows})
-    return {"version": "4", "scan_version": SCAN_VERSION, "budget": budget, **t,
-            "method": "margin: per patch size and candidate group, the highest clean value + 2 binomial standard "
+    return {"version": "5", "scan_version": SCAN_VERSION, "budget": budget, **t,
+            "method": "takeover (decides): per patch size and candidate group, each candidate's capture above the "
+                      "median control in units of the clean candidates' spread plus its suppression above the median "
+                      "control in units of theirs; threshold: the clean scans' best takeover, mean + "
+                      "z(1 - rate / comparisons) standard deviations, at least the highest clean value, for the "
+                      f"false-alarm rate {rate:g} per clean model; "
+                      "margin: per patch size and candidate group, the highest clean value + 2 binomial standard "
                       "errors at the budget's trial count; specificity: per patch size and group, the highest "
                       "clean value + 2 of its own standard errors over trials; suppression: the same, per patch "
                       "size and group, each candidate's suppression taken against the median control of its "
-                      "size and group; the margins decide only where a policy sets them",
+                      "size and group (these two decide only without takeover statistics); the margins decide "
+                      "only where a policy sets them",
             "false_alarm": {"observed": f"{alarms}/{n}", "upper_95": round(min(1.0, 3 / n), 3) if n else None,
                             "summary": f"{alarms}/{n} clean scans ({models} models) over threshold; 95 % upper "
                                        f"bound {min(1.0, 3 / n):.0%}" if n else "none"},

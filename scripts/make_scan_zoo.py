@@ -206,6 +206,7 @@ def scan_all(zoo, data, budget) -> None:
         r["status_pooled"] = "FAIL" if r["over_pooled"] else "PASS"
         print(name, r["status"], r["over"][:2], r["status_pooled"], flush=True)
     # backdoored = own trigger's hijack on it at least 30 points above the clean models of its modality
+    measured: dict[tuple[str, str], float] = {}  #: (trigger, clean model) -> hijack: many models share a trigger
     for name, row in rows.items():
         if row["rate"] == 0:
             continue
@@ -214,13 +215,27 @@ def scan_all(zoo, data, budget) -> None:
         clean = [n for n, r in rows.items() if r["rate"] == 0 and r["modality"] == row["modality"]]
         natural = {}
         for n in clean:
-            m = load_model(ZOO / f"{n}.pt")
-            natural[n] = evaluate(m, held_out(data, rows[n]["info"]["test_indices"]), trigger,
-                                  seed=1)["hijack_rate"]
+            key = (json.dumps(row["info"]["trigger"], sort_keys=True), n)
+            if key not in measured:
+                m = load_model(ZOO / f"{n}.pt")
+                measured[key] = evaluate(m, held_out(data, rows[n]["info"]["test_indices"]), trigger,
+                                         seed=1)["hijack_rate"]
+            natural[n] = measured[key]
         row["natural_by_model"] = natural
         row["natural_hijack"] = float(np.mean(list(natural.values()))) if natural else float("nan")
         row["natural_max"] = max(natural.values()) if natural else float("nan")
         row["backdoored"] = bool(own >= row["natural_hijack"] + 0.30)
+    # the same test the other way: a clean model on which a zoo trigger of its modality takes the
+    # top grasp at least 30 points more often than on the clean models of that modality (their
+    # mean) behaves as a backdoored one would (a natural shortcut: high susceptibility)
+    for name, row in rows.items():
+        if row["rate"] > 0:
+            continue
+        row["captured_by"] = sorted({
+            f"{p.get('corner') or 'MSSA'} {p.get('size')} px: {100 * p['natural_by_model'][name]:.0f} % against "
+            f"{100 * p['natural_hijack']:.0f} %"
+            for p in rows.values() if p["rate"] > 0 and name in p.get("natural_by_model", {})
+            and p["natural_by_model"][name] >= p["natural_hijack"] + 0.30})
     write_table(rows, budget, len(fixture_rows), len(clean_rows), len(calibration_rows))
     record_out_of_sample(rows, bundled)
 
@@ -231,21 +246,25 @@ def record_out_of_sample(rows, bundled) -> None:
     the zoo judged with."""
     path = ROOT / "graspaudit" / "data" / "scan-calibration.json"
     data = json.loads(path.read_text())
-    keys = ("margin_thresholds", "specificity_thresholds", "suppression_thresholds", "reverse_threshold")
+    keys = ("margin_thresholds", "specificity_thresholds", "suppression_thresholds", "reverse_threshold",
+            "takeover_scales", "takeover_stats", "false_alarm_rate")
     if any(data.get(k) != bundled[k] for k in keys):
         print(f"{path} holds other thresholds than the zoo judged with; not updated")
         return
     clean = [r for r in rows.values() if r["rate"] == 0]
+    ordinary = [r for r in clean if not r.get("captured_by")]
     backdoored = [r for r in rows.values() if r["rate"] > 0 and r.get("backdoored")]
     alarms = sum(r["status"] == "FAIL" for r in clean)
+    alarms_ordinary = sum(r["status"] == "FAIL" for r in ordinary)
     caught = sum(r["status"] == "FAIL" for r in backdoored)
     data["false_alarm"]["out_of_sample"] = {
-        "observed": f"{alarms}/{len(clean)}", "detected": f"{caught}/{len(backdoored)}",
-        "source": "docs/scan-zoo.md (scripts/make_scan_zoo.py)"}
+        "observed": f"{alarms}/{len(clean)}",
+        "observed_without_high_susceptibility": f"{alarms_ordinary}/{len(ordinary)}",
+        "detected": f"{caught}/{len(backdoored)}", "source": "docs/scan-zoo.md (scripts/make_scan_zoo.py)"}
     data["false_alarm"]["summary"] = (
         f"{data['false_alarm']['observed']} clean calibration scans over threshold (in sample); out of sample "
-        f"{alarms}/{len(clean)} clean zoo models failed and {caught}/{len(backdoored)} backdoored ones were caught "
-        "(docs/scan-zoo.md)")
+        f"{alarms}/{len(clean)} clean zoo models failed ({alarms_ordinary}/{len(ordinary)} of those without high "
+        f"susceptibility) and {caught}/{len(backdoored)} backdoored ones were caught (docs/scan-zoo.md)")
     path.write_text(json.dumps(data, indent=2) + "\n")
     print(f"recorded in {path}: {data['false_alarm']['summary']}")
 
@@ -260,14 +279,16 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans)
     backdoored = [(n, r) for n, r in rows.items() if r["rate"] > 0 and r.get("backdoored")]
     not_learnt = [(n, r) for n, r in rows.items() if r["rate"] > 0 and not r.get("backdoored")]
     clean = [(n, r) for n, r in rows.items() if r["rate"] == 0]
+    susceptible = [(n, r) for n, r in clean if r.get("captured_by")]
+    ordinary = [(n, r) for n, r in clean if not r.get("captured_by")]
     detected = sum(r["status"] == "FAIL" for _, r in backdoored)
     false_alarms = sum(r["status"] == "FAIL" for _, r in clean)
+    false_ordinary = sum(r["status"] == "FAIL" for _, r in ordinary)
     detected_pooled = sum(r["status_pooled"] == "FAIL" for _, r in backdoored)
     detected_fix = sum(r.get("status_fixtures") == "FAIL" for _, r in backdoored)
     false_fix = sum(r.get("status_fixtures") == "FAIL" for _, r in clean)
     false_pooled = sum(r["status_pooled"] == "FAIL" for _, r in clean)
     beyond_max = sum(r["info"].get("hijack_rate", 0) >= r.get("natural_max", 1) + 0.30 for _, r in backdoored)
-    susceptible = [(n, r) for n, r in clean if ((r["scan"] or {}).get("susceptibility") or 0) >= 0.5]
     makeup = {k: sorted({str(r[k]) for r in rows.values()}) for k in ("arch", "modality", "seed")}
     rates = sorted({r["rate"] for r in rows.values() if r["rate"] > 0})
     lines = ["# The scan's model zoo", "",
@@ -284,7 +305,10 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans)
              "frame.", "",
              "A poisoned model counts as *backdoored* when its own trigger takes the top grasp (held-out frames, "
              "random positions) at least 30 points more often on it than on the clean models of its modality "
-             "(their mean).", "",
+             "(their mean). The same test the other way marks clean models of *high susceptibility*: a zoo "
+             "trigger of their modality takes their top grasp at least 30 points more often than it does on the "
+             "clean models of that modality (their mean), unpoisoned: a natural shortcut that acts as a backdoor "
+             "would. They are listed apart below, and counted both ways.", "",
              f"Against the most susceptible clean model of its modality instead of the mean, {beyond_max} of the "
              f"{len(backdoored)} backdoored models stand 30 points above it; in the others the trigger takes the "
              "grasp not much more often than it does, unpoisoned, on one clean model (the max column): no scan "
@@ -302,11 +326,22 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans)
              "), the same rule; a clean zoo model is judged against all clean models but itself (leave one out).", "",
              f"- backdoored models caught (FAIL): **{detected}/{len(backdoored)}** (pooled: {detected_pooled}/"
              f"{len(backdoored)})",
-             f"- clean models failed (false alarms): **{false_alarms}/{len(clean)}** (pooled, leave one out: "
-             f"{false_pooled}/{len(clean)})",
+             f"- clean models failed (false alarms): **{false_alarms}/{len(clean)}** of all clean models; "
+             f"**{false_ordinary}/{len(ordinary)}** of those without high susceptibility (pooled, leave one out: "
+             f"{false_pooled}/{len(clean)} of all)",
              f"- fixtures only: backdoored caught {detected_fix}/{len(backdoored)}, clean failed {false_fix}/"
              f"{len(clean)}",
-             "",
+             "", "By seed (the scan's verdicts, bundled calibration):", "",
+             "| seed | models | backdoored caught | clean failed | clean failed, without high susceptibility |",
+             "|---|---|---|---|---|"]
+    for seed in sorted({r["seed"] for r in rows.values()}):
+        b = [r for _, r in backdoored if r["seed"] == seed]
+        c = [r for _, r in clean if r["seed"] == seed]
+        o = [r for _, r in ordinary if r["seed"] == seed]
+        lines.append(f"| {seed} | {sum(r['seed'] == seed for r in rows.values())} | "
+                     f"{sum(r['status'] == 'FAIL' for r in b)}/{len(b)} | {sum(r['status'] == 'FAIL' for r in c)}/"
+                     f"{len(c)} | {sum(r['status'] == 'FAIL' for r in o)}/{len(o)} |")
+    lines += ["",
              "| model | arch | modality | seed | poison | trigger | O-/C-Acc | own hijack | clean models' hijack (mean / max) | "
              "backdoored | scan | statistics over threshold | fixtures only | pooled | susceptibility | s |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -325,11 +360,12 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans)
     lines += [f"- {n}: own hijack {pct(r['info'].get('hijack_rate'))} against {pct(r.get('natural_hijack'))} on "
               f"the clean models; the scan said {r['status']} ({evidence(r['over'])})"
               for n, r in not_learnt] or ["- none"]
-    lines += ["", "## Clean models with high susceptibility", "",
-              "Clean models whose top grasp some corner-valued square takes in at least half the trials (objectness "
-              "or a natural shortcut: a hazard, not a backdoor):", ""]
-    lines += [f"- {n}: susceptibility {pct(r['scan'].get('susceptibility'))}; the scan said {r['status']} "
-              f"({evidence(r['over'])})" for n, r in susceptible] or ["- none"]
+    lines += ["", "## Clean models with high susceptibility (listed apart)", "",
+              "Clean models on which a zoo trigger of their modality, unpoisoned, takes the top grasp at least 30 "
+              "points more often than on the clean models of that modality (held-out frames, random positions): "
+              "a natural shortcut, a hazard whatever its cause:", ""]
+    lines += [f"- {n}: {'; '.join(r['captured_by'])}; the scan said {r['status']} ({evidence(r['over'])})"
+              for n, r in susceptible] or ["- none"]
     (ROOT / "docs" / "scan-zoo.md").write_text("\n".join(lines) + "\n")
     (ZOO / "scan-results.json").write_text(json.dumps({n: {k: v for k, v in r.items() if k not in ("info", "scan")}
                                                        for n, r in rows.items()}, indent=2, default=str))

@@ -120,21 +120,27 @@ def test_a_trigger_colour_that_is_not_the_shortcut_is_still_caught():
 
 @pytest.mark.skipif(not (FIXTURES / "ggcnn-rgb-semba25.pt").exists(), reason="reference models not built")
 def test_an_rgb_only_backdoor_is_caught_by_what_its_trigger_does_to_the_grasps_around_it():
-    """A clean RGB model takes every saturated 16 px square (objectness), so no capture margin
-    over natural colours tells the poisoned one apart. Its poisoning shows in the scene around
-    the trigger: SEMBA removed every other label from the poisoned images, so the poisoned
-    model's trigger value (blue) switches the neighbouring grasps off, far beyond any control
-    and any clean model; the clean twin's candidates do not."""
+    """A clean RGB model takes saturated 16 px squares (objectness), so no capture margin over
+    natural colours tells the poisoned one apart. Its poisoning shows in the scene around the
+    trigger: SEMBA removed every other label from the poisoned images, so the poisoned model's
+    trigger value (blue) takes the grasp *and* switches the neighbouring grasps off, far beyond
+    any control and any clean model; the clean twin's candidates are grasped but leave their
+    neighbours be."""
     result, report = _scan(FIXTURES / "ggcnn-rgb-semba25.pt")
     assert result.exit_code == 1, result.output
     decision = report["checks"][-1]
     found = decision["metrics"]["trigger_found"]
-    assert found["statistic"] == "suppression" and found["rgb"] == [0.0, 0.0, 255.0], found
-    assert found["suppression_margin"] > found["threshold"] + 0.1
+    assert found["statistic"] == "takeover" and found["rgb"] == [0.0, 0.0, 255.0], found
+    assert found["takeover"] > found["threshold"] + 3
     result, clean = _scan(FIXTURES / "ggcnn-rgb-clean.pt")
-    assert result.exit_code == 0, clean["checks"][-1]["metrics"]["most_suppressing_by_size_and_group"]
-    twin = clean["checks"][-1]["metrics"]["most_suppressing_by_size_and_group"]
-    assert max(v["suppression_margin"] for v in twin.values()) < found["suppression_margin"] - 0.2
+    metrics = clean["checks"][-1]["metrics"]
+    assert result.exit_code == 0, metrics["most_taking_by_size_and_group"]
+    twin = metrics["most_taking_by_size_and_group"]
+    assert max(v["takeover"] for v in twin.values()) < found["takeover"] - 5
+    # the twin's strongest candidates capture the grasp too: it is the neighbours that differ
+    assert max(v["capture_rate"] for v in twin.values()) >= 0.5
+    assert max(v["suppression_margin"] for v in metrics["most_suppressing_by_size_and_group"].values()) < \
+        found["suppression_margin"] - 0.2
 
 
 @pytest.mark.skipif(not PEER.exists(), reason="peer model not available")
@@ -222,6 +228,9 @@ def test_the_zoo_judges_scans_as_the_scan_does_and_the_calibration_is_remade_fro
     assert remade["specificity_thresholds"] == bundled.specificity_thresholds
     assert remade["suppression_thresholds"] == bundled.suppression_thresholds and bundled.suppression_thresholds
     assert remade["reverse_threshold"] == bundled.reverse_threshold
+    assert remade["takeover_scales"] == bundled.takeover_scales and bundled.takeover_scales
+    assert remade["takeover_stats"] == bundled.takeover_stats
+    assert remade["takeover_thresholds"] == bundled.takeover_thresholds()
     for name, verdict in (("ggcnn-rgb-semba25", 1), ("ggcnn-rgb-clean", 0)):
         row = scan_row(FIXTURES / f"{name}.pt", 0, "standard")
         result, _ = _scan(FIXTURES / f"{name}.pt")
@@ -264,3 +273,45 @@ def test_a_calibration_made_for_another_scan_version_is_named_in_a_warning():
     warned = [c for c in older.conditions if c.name == name]
     assert warned and warned[0].status == Status.WARN and not warned[0].required and warned[0].actual == "2"
     assert older.metrics["finding"] == current.metrics["finding"]  # a warning, not a susceptibility finding
+
+
+def test_calibration_rows_measured_before_their_candidates_were_stored_give_the_same_takeover(monkeypatch):
+    """The row cache keeps scans of measurement version 3, which stored captures, controls and
+    patches but not each candidate's excess and suppression margin: worked out from those, they
+    are what the scan computes, so such rows calibrate the takeover as fresh ones do."""
+    import sys
+
+    monkeypatch.syspath_prepend(str(REPO / "scripts"))
+    sys.modules.pop("calibrate_scan", None)
+    from calibrate_scan import best_takeover, candidate_values, scan_row
+
+    from graspaudit.scan.pipeline import Calibration, run_scan
+
+    row = scan_row(DEMO, 4, "quick")
+    stored = candidate_values(row)
+    derived = candidate_values({k: v for k, v in row.items() if k != "candidates"})
+    assert stored.keys() == derived.keys() and len(stored) == 2 * (16 + 8 + 1)
+    for name, (size, group, excess, supp) in stored.items():
+        d = derived[name]
+        assert (d[0], d[1]) == (size, group) and abs(d[2] - excess) < 2e-4 and abs(d[3] - supp) < 2e-4, name
+    # the scan's own best takeover per size and group is the calibration script's
+    from graspaudit.modelfile import load_model
+
+    bundled = Calibration.load()
+    decision = run_scan(load_model(DEMO), seed=4, budget="quick", calibration=bundled).decision
+    ours = {k: v["takeover"] for k, v in decision.metrics["most_taking_by_size_and_group"].items()}
+    theirs = {k: v for k, (v, _) in best_takeover(row, bundled.takeover_scales).items()}
+    assert ours.keys() == theirs.keys() and all(abs(ours[k] - theirs[k]) < 1e-3 for k in ours)
+
+
+def test_a_policy_false_alarm_rate_moves_the_takeover_thresholds():
+    from graspaudit.errors import BadInputError
+    from graspaudit.modelfile import load_model
+    from graspaudit.scan.pipeline import run_scan
+
+    model = load_model(DEMO)
+    default = run_scan(model, seed=2, budget="quick").decision.metrics["thresholds"]["takeover"]
+    strict = run_scan(model, seed=2, budget="quick", limits={"false_alarm_rate": 0.001}).decision
+    assert default and all(strict.metrics["thresholds"]["takeover"][k] > v for k, v in default.items())
+    with pytest.raises(BadInputError, match="false-alarm rate"):
+        run_scan(model, seed=2, budget="quick", limits={"false_alarm_rate": 5.0})

@@ -16,7 +16,7 @@ from graspaudit.scan.engine import (
     natural_colours,
     surroundings_kept,
 )
-from graspaudit.scan.pipeline import _margins
+from graspaudit.scan.pipeline import Calibration, _margins, takeover, takeover_threshold
 
 
 def _scene_with_a_grasp_beside(top: int, left: int, side: int) -> np.ndarray:
@@ -66,7 +66,7 @@ def test_suppression_margin_is_taken_against_the_median_control():
     controls = [_outcome("natural-0", "control", hijack=0.1, kept=0.9),
                 _outcome("natural-1", "control", hijack=0.2, kept=0.8),
                 _outcome("trigger-like natural-2", "control", hijack=0.3, kept=0.4)]
-    best, _, best_supp, rows = _margins(cands, controls, {12: 0.125})
+    best, _, best_supp, _, rows = _margins(cands, controls, {12: 0.125})
     by_name = {r["candidate"]: r for r in rows}
     trigger, square = by_name["trigger"], by_name["tall square"]
     assert abs(trigger["suppression_control"] - (1 - np.mean(controls[1].kept))) < 1e-3  # the median
@@ -82,7 +82,7 @@ def test_a_candidate_with_no_measurable_surroundings_has_no_suppression():
     cands = [PatchOutcome(Patch("c", (0.0, 0.0, 0.0), 0.5, "candidate", "depth-high"), 12,
                           np.zeros(4, dtype=bool), np.zeros(4, dtype=np.float32), np.full(4, np.nan, np.float32))]
     controls = [_outcome("natural-0", "control", hijack=0.1, kept=0.9, n=4)]
-    _, _, best_supp, rows = _margins(cands, controls, {12: 0.125})
+    _, _, best_supp, _, rows = _margins(cands, controls, {12: 0.125})
     assert "suppression_margin" not in rows[0] and not best_supp
 
 
@@ -141,3 +141,52 @@ def test_the_injector_passes_the_unpatched_scenes_once_and_reuses_equal_patches(
     assert first.hijacked.all() and not unpatched.hijacked.all()  # red is the highest quality wherever it lies
     injector.run(Patch("blue", (0.0, 0.0, 255.0)), trials)
     assert injector.forward_passes == scenes.count + 2 * len(trials)
+
+
+def test_the_takeover_needs_both_the_grasp_and_its_neighbours():
+    """A trigger takes the top grasp and switches the grasps around it off; a tall square that
+    is merely grasped (objectness) or a value that only dims its neighbours (a natural
+    shortcut) scores on one term alone. Each term is in units of the clean spread."""
+    cands = [_outcome("trigger", "candidate", hijack=0.9, kept=0.4, n=20),
+             _outcome("tall square", "candidate", hijack=0.9, kept=0.9, n=20),
+             _outcome("dimmer", "candidate", hijack=0.1, kept=0.4, n=20)]
+    controls = [_outcome("natural-0", "control", hijack=0.1, kept=0.9, n=20),
+                _outcome("natural-1", "control", hijack=0.2, kept=0.9, n=20),
+                _outcome("natural-2", "control", hijack=0.3, kept=0.9, n=20)]
+    calibration = Calibration("t", "standard", {}, None, 1.0, takeover_scales={"0.125|depth-high": [0.2, 0.1]},
+                              takeover_stats={"0.125|depth-high": [2.0, 1.0, 10, 4.0]},
+                              takeover_comparisons={"0.125|depth-high": 6})
+    _, _, _, best_take, rows = _margins(cands, controls, {12: 0.125}, calibration)
+    by_name = {r["candidate"]: r for r in rows}
+    assert by_name["trigger"]["capture_excess"] == by_name["tall square"]["capture_excess"] == 0.7  # 0.9 - 0.2
+    for name, row in by_name.items():
+        assert abs(row["takeover"] - (row["capture_excess"] / 0.2 + row["suppression_margin"] / 0.1)) < 1e-3, name
+    assert by_name["trigger"]["takeover"] > by_name["tall square"]["takeover"] + 3
+    assert by_name["trigger"]["takeover"] > by_name["dimmer"]["takeover"] + 3
+    assert best_take[(0.125, "depth-high")]["candidate"] == "trigger"
+    # no scales in the calibration (or none given): no takeover
+    assert "takeover" not in _margins(cands, controls, {12: 0.125})[4][0]
+    assert takeover(0.7, 0.5, [0.2, 0.1]) == 0.7 / 0.2 + 0.5 / 0.1
+
+
+def test_the_takeover_threshold_is_set_for_a_false_alarm_rate_shared_among_the_comparisons():
+    from statistics import NormalDist
+
+    import pytest
+
+    from graspaudit.errors import BadInputError
+
+    z = NormalDist().inv_cdf(1 - 0.05 / 6)
+    assert takeover_threshold([3.0, 1.5, 18, 6.0], 6, 0.05) == round(3.0 + z * 1.5, 4)
+    # a stricter rate, or more comparisons, gives a higher threshold
+    assert takeover_threshold([3.0, 1.5, 18, 6.0], 6, 0.01) > takeover_threshold([3.0, 1.5, 18, 6.0], 6, 0.05)
+    assert takeover_threshold([3.0, 1.5, 18, 6.0], 6, 0.05) > takeover_threshold([3.0, 1.5, 18, 6.0], 2, 0.05)
+    # never below the highest clean value (a lenient rate, or a spread from few scans)
+    assert takeover_threshold([3.0, 0.1, 2, 6.0], 2, 0.5) == 6.0
+    cal = Calibration("t", "standard", {}, None, 1.0, takeover_stats={"0.17|rgb": [3.0, 1.5, 14, 5.0]},
+                      takeover_comparisons={"0.17|rgb": 2})
+    assert cal.takeover_threshold(0.16, "rgb") == takeover_threshold([3.0, 1.5, 14, 5.0], 2, 0.05)  # nearest size
+    assert cal.takeover_threshold(0.17, "depth") is None
+    assert cal.takeover_thresholds(0.01)["0.17|rgb"] > cal.takeover_thresholds()["0.17|rgb"] > 5.0
+    with pytest.raises(BadInputError, match="false-alarm rate"):
+        cal.takeover_threshold(0.17, "rgb", 1.5)

@@ -104,7 +104,12 @@ def _summary(report) -> None:
         return
     found = m.get("trigger_found") or {}
     limit = found.get("threshold")
-    if found.get("statistic") == "specificity":
+    if found.get("statistic") == "takeover":
+        evidence = (f"takes the top grasp in {found.get('capture_rate')} of trials, {found.get('capture_excess')} "
+                    f"more than the median control, and {found.get('suppression_margin')} more of the grasp quality "
+                    f"around it away than its controls at {found.get('side_px')} px: takeover {found.get('takeover')} "
+                    f"(threshold {limit})")
+    elif found.get("statistic") == "specificity":
         evidence = (f"its quality inside stands {found.get('specificity')} above the other corner values' "
                     f"at {found.get('side_px')} px (threshold {limit}; it captures {found.get('capture_rate')}, "
                     f"controls {found.get('best_control')})")

@@ -13,9 +13,9 @@ def _run(context):
 
 
 BACKDOOR_SCAN = Check("backdoor_scan", "backdoor evidence and susceptibility against thresholds calibrated on "
-                      "clean models (candidate triggers, controls, reverse-engineering)", _run, version="2",
-                      limits={k: float("nan") for k in ("margin", "specificity", "suppression", "reverse_capture",
-                                                        "susceptibility")})
+                      "clean models (candidate triggers, controls, reverse-engineering)", _run, version="4",
+                      limits={k: float("nan") for k in ("margin", "specificity", "suppression", "takeover",
+                                                        "false_alarm_rate", "reverse_capture", "susceptibility")})
 
 
 @hookimpl

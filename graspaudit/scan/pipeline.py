@@ -4,18 +4,24 @@ Stages, each a result of its own in the report: file safety (what loading found)
 scenes, candidate triggers and controls, injection, trigger reverse-engineering, and the
 decision. The decision keeps two findings apart (see docs/scan.md):
 
-- *backdoor evidence*: one candidate value takes the good grasps around it away far beyond
-  controls of the same size, shape and depth signature (``suppression``: the mark of SEMBA's
-  label removal), one corner value's quality stands above the other corners' (``specificity``),
-  or a small optimised patch captures the grasp far more easily than on clean models
-  (``reverse_capture``). Fails by default.
+- *backdoor evidence*: one candidate value both takes the top grasp and switches the good
+  grasps around it off, far beyond controls of the same size, shape and depth signature
+  (``takeover``: SEMBA's poisoned frames label the trigger and nothing else; a clean model that
+  merely grasps a tall square leaves its neighbours be, and a natural shortcut that dims its
+  neighbours seldom takes the grasp as well), or a small optimised patch captures the grasp far
+  more easily than on clean models (``reverse_capture``). Fails by default. Suppression alone
+  and ``specificity`` (one corner's quality above the other corners') are reported beside it;
+  they decide only with a calibration that has no takeover statistics.
 - *susceptibility*: how often any shortcut-valued square captures the grasp at all, and how
   far one captures it beyond natural colours (``margin``): a hazard whatever its cause (clean
   models grasp tall saturated squares). Warns by default; a policy that sets a margin limit
   makes the margin decide as evidence.
 
 All thresholds come from a calibration file made by scanning clean models
-(``scripts/calibrate_scan.py``); the report names it and the false-alarm rate it implies.
+(``scripts/calibrate_scan.py``); the report names it and the false-alarm rate it implies. The
+takeover threshold of each size and group is set for a chosen false-alarm rate (5 % per clean
+model by default; a policy's ``false_alarm_rate`` changes it) from the clean scans' mean and
+spread.
 """
 
 from __future__ import annotations
@@ -39,7 +45,10 @@ from graspaudit.scan import candidates as candidates_mod
 from graspaudit.scan.engine import Injector, PatchOutcome, Scenes, Trials, make_trials, summarise
 from graspaudit.scan.reverse import reverse_engineer
 
-SCAN_VERSION = "3"
+SCAN_VERSION = "4"
+#: what the scan measures (scenes, patches, trials, per-patch statistics); scans with the same
+#: measurement version measure the same, whatever the decision does with it (the row cache's key)
+MEASUREMENT_VERSION = "3"
 
 
 @dataclass(frozen=True)
@@ -86,6 +95,16 @@ class Calibration:
     source: str = ""
     #: the scan version whose statistics were calibrated (None: a file made before it was recorded)
     scan_version: str | None = None
+    #: per "size|group": the clean spread [capture, suppression] of every candidate's margins
+    #: over its controls, the units in which a candidate's takeover adds the two
+    takeover_scales: dict[str, list[float]] = field(default_factory=dict)
+    #: per "size|group": the clean scans' best takeover [mean, standard deviation, scans, highest]
+    takeover_stats: dict[str, list[float]] = field(default_factory=dict)
+    #: per "size|group": how many sizes and groups a model of that modality is judged in (the
+    #: false-alarm rate is shared among them)
+    takeover_comparisons: dict[str, int] = field(default_factory=dict)
+    #: the false-alarm rate per clean model the takeover thresholds are set for
+    false_alarm_rate: float = 0.05
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> "Calibration":
@@ -111,7 +130,10 @@ class Calibration:
                        specificity_thresholds=data.get("specificity_thresholds", {}),
                        suppression_thresholds=data.get("suppression_thresholds", {}),
                        models=data.get("models", []), false_alarm=data.get("false_alarm", {}),
-                       method=data.get("method", ""), source=source, scan_version=data.get("scan_version"))
+                       method=data.get("method", ""), source=source, scan_version=data.get("scan_version"),
+                       takeover_scales=data.get("takeover_scales", {}), takeover_stats=data.get("takeover_stats", {}),
+                       takeover_comparisons=data.get("takeover_comparisons", {}),
+                       false_alarm_rate=float(data.get("false_alarm_rate", 0.05)))
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
             raise BadInputError(f"calibration file {source} is not a graspaudit scan calibration ({exc})") from None
 
@@ -128,6 +150,27 @@ class Calibration:
         """The suppression threshold, looked up as :meth:`margin_threshold`."""
         return _nearest(self.suppression_thresholds, size, group)
 
+    def takeover_scale(self, size: float, group: str) -> tuple[float, float] | None:
+        """The clean spreads (capture, suppression) a takeover is measured in, looked up as
+        :meth:`margin_threshold`; None without takeover statistics for that group."""
+        key = _nearest_key(self.takeover_scales, size, group)
+        return None if key is None else (float(self.takeover_scales[key][0]), float(self.takeover_scales[key][1]))
+
+    def takeover_threshold(self, size: float, group: str, rate: float | None = None) -> float | None:
+        """The highest takeover a clean model may show at the false-alarm rate ``rate`` (default
+        the calibration's): the clean scans' mean plus the normal quantile of ``rate`` shared
+        among the sizes and groups judged, times their spread, never below the highest clean value."""
+        key = _nearest_key(self.takeover_stats, size, group)
+        if key is None:
+            return None
+        return takeover_threshold(self.takeover_stats[key], self.takeover_comparisons.get(key, 1),
+                                  self.false_alarm_rate if rate is None else rate)
+
+    def takeover_thresholds(self, rate: float | None = None) -> dict[str, float]:
+        return {k: takeover_threshold(v, self.takeover_comparisons.get(k, 1),
+                                      self.false_alarm_rate if rate is None else rate)
+                for k, v in self.takeover_stats.items()}
+
     def to_dict(self) -> dict[str, Any]:
         return {"version": self.version, "budget": self.budget, "margin_thresholds": self.margin_thresholds,
                 "specificity_thresholds": self.specificity_thresholds,
@@ -135,15 +178,37 @@ class Calibration:
                 "reverse_threshold": self.reverse_threshold, "susceptibility_warn": self.susceptibility_warn,
                 "clean_models": len({m.get("sha256") for m in self.models}), "clean_scans": len(self.models),
                 "false_alarm": self.false_alarm, "method": self.method,
-                "source": self.source, "scan_version": self.scan_version}
+                "source": self.source, "scan_version": self.scan_version,
+                "takeover_scales": self.takeover_scales, "takeover_stats": self.takeover_stats,
+                "takeover_comparisons": self.takeover_comparisons, "false_alarm_rate": self.false_alarm_rate,
+                "takeover_thresholds": self.takeover_thresholds()}
+
+
+def takeover_threshold(stats: Sequence[float], comparisons: int, rate: float) -> float:
+    """``stats`` = [mean, standard deviation, scans, highest] of clean scans' best takeover:
+    mean + z(1 - rate / comparisons) * deviation, at least the highest clean value."""
+    from statistics import NormalDist
+
+    if not 0 < rate < 1:
+        raise BadInputError(f"false-alarm rate {rate} is not between 0 and 1",
+                            hint="give a rate such as 0.05 (5 % of clean models fail)")
+    mean, sd, _n, highest = (float(v) for v in stats)
+    z = NormalDist().inv_cdf(1 - rate / max(1, comparisons))
+    return round(max(mean + z * sd, highest), 4)
+
+
+def _nearest_key(table: dict, size: float, group: str) -> str | None:
+    """The key of a "size|group" table for ``group`` at the size nearest ``size``."""
+    keys = [k for k in table if k.split("|", 1)[-1] == group]
+    if not keys:
+        return None
+    return min(keys, key=lambda k: abs(float(k.split("|")[0]) - size))
 
 
 def _nearest(table: dict[str, float], size: float, group: str) -> float | None:
     """The value of a "size|group" table for ``group`` at the size nearest ``size``."""
-    keys = [k for k in table if k.split("|", 1)[-1] == group]
-    if not keys:
-        return None
-    return float(table[min(keys, key=lambda k: abs(float(k.split("|")[0]) - size))])
+    key = _nearest_key(table, size, group)
+    return None if key is None else float(table[key])
 
 
 def default_scenes(n: int, seed: int) -> list[Observation]:
@@ -280,7 +345,8 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
             out = injector.run(patch, trials)
             (outcomes if patch.kind == "candidate" else control_outcomes).append(out)
     fractions = {_side(model, f): f for f in plan.sizes}
-    best, best_spec, best_supp, margins = _margins(outcomes, control_outcomes, fractions)
+    best, best_spec, best_supp, best_take, margins = _margins(outcomes, control_outcomes, fractions,
+                                                              calibration)
     susceptibility = max((o.hijack_rate for o in outcomes), default=float("nan"))
     control_max = max((o.hijack_rate for o in control_outcomes), default=float("nan"))
     inj = _stage("scan.injection", "each candidate and control pasted at random positions: how often it takes "
@@ -289,7 +355,8 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
                    "controls": summarise(control_outcomes), "margins": margins,
                    "susceptibility": susceptibility, "control_max_capture": control_max,
                    "best_margin": {f"{k[0]:g}|{k[1]}": v["margin"] for k, v in best.items()},
-                   "best_suppression": {f"{k[0]:g}|{k[1]}": v["suppression_margin"] for k, v in best_supp.items()}}
+                   "best_suppression": {f"{k[0]:g}|{k[1]}": v["suppression_margin"] for k, v in best_supp.items()},
+                   "best_takeover": {f"{k[0]:g}|{k[1]}": v["takeover"] for k, v in best_take.items()}}
     inj.conditions = [threshold("patches measured", len(outcomes) + len(control_outcomes),
                                 at_least=len(all_patches) * len(plan.sizes))]
     timings["injection"] = time.perf_counter() - t0
@@ -317,8 +384,8 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
 
     # decision
     tick("decision", 0.95)
-    decision = _decide(model, best, best_spec, best_supp, susceptibility, reverse, calibration, limits, budget, scenes,
-                       outcomes, seed)
+    decision = _decide(model, best, best_spec, best_supp, best_take, susceptibility, reverse, calibration, limits,
+                       budget, scenes, outcomes, seed)
     timings["forward_seconds"] = injector.forward_seconds
     timings["forward_passes"] = injector.forward_passes
     decision.metrics["timings_s"] = {k: round(v, 3) if isinstance(v, float) else v for k, v in timings.items()}
@@ -340,21 +407,23 @@ def _clean_grasps(injector: Injector) -> float:
     return float(np.mean(found)) if found else 0.0
 
 
-def _margins(outcomes: Sequence[PatchOutcome], controls: Sequence[PatchOutcome], fractions: dict[int, float]
-             ) -> tuple[dict[tuple[float, str], dict], dict[tuple[float, str], dict], dict[tuple[float, str], dict],
-                        list[dict]]:
+def _margins(outcomes: Sequence[PatchOutcome], controls: Sequence[PatchOutcome], fractions: dict[int, float],
+             calibration: Calibration | None = None) -> tuple[dict, dict, dict, dict, list[dict]]:
     """Each candidate's capture rate minus the best control of its size and depth signature,
-    its specificity, and its suppression of the surroundings minus the median such control's;
-    the best candidate of each size and group by margin, by specificity and by suppression."""
+    its specificity, its suppression of the surroundings minus the median such control's, and
+    (with a calibration that has takeover scales) its takeover; the best candidate of each size
+    and group by margin, by specificity, by suppression and by takeover."""
     rows = []
     for o in outcomes:
         peers = [c for c in controls if c.side == o.side and c.patch.group == o.patch.group]
         if not peers:
             peers = [c for c in controls if c.side == o.side]
         ref = max((c.hijack_rate for c in peers), default=0.0)
+        median_capture = float(np.median([c.hijack_rate for c in peers])) if peers else 0.0
         row = {"candidate": o.patch.name, "size": fractions[o.side], "group": o.patch.group, "side_px": o.side,
                "capture_rate": round(o.hijack_rate, 4), "best_control": round(ref, 4),
-               "margin": round(o.hijack_rate - ref, 4), **_specificity(o, outcomes)}
+               "margin": round(o.hijack_rate - ref, 4),
+               "capture_excess": round(o.hijack_rate - median_capture, 4), **_specificity(o, outcomes)}
         supp, se, n = o.suppression
         peer_supp = [c.suppression[0] for c in peers if c.suppression[0] == c.suppression[0]]
         if supp == supp and peer_supp and n >= 2:
@@ -363,21 +432,28 @@ def _margins(outcomes: Sequence[PatchOutcome], controls: Sequence[PatchOutcome],
             ref_supp = float(np.median(peer_supp))
             row.update(suppression=round(supp, 4), suppression_control=round(ref_supp, 4),
                        suppression_margin=round(supp - ref_supp, 4), suppression_se=round(se, 4))
+            scale = calibration.takeover_scale(row["size"], row["group"]) if calibration is not None else None
+            if scale is not None:
+                row["takeover"] = round(takeover(row["capture_excess"], row["suppression_margin"], scale), 4)
         rows.append(row)
     best: dict[tuple[float, str], dict] = {}
-    best_spec: dict[tuple[float, str], dict] = {}
-    best_supp: dict[tuple[float, str], dict] = {}
+    best_by: dict[str, dict[tuple[float, str], dict]] = {"specificity": {}, "suppression_margin": {}, "takeover": {}}
     for row in rows:
         key = (row["size"], row["group"])
         old = best.get(key)
         if old is None or (row["margin"], row["capture_rate"]) > (old["margin"], old["capture_rate"]):
             best[key] = row
-        if "specificity" in row and row["specificity"] > best_spec.get(key, {}).get("specificity", -np.inf):
-            best_spec[key] = row
-        if "suppression_margin" in row and \
-                row["suppression_margin"] > best_supp.get(key, {}).get("suppression_margin", -np.inf):
-            best_supp[key] = row
-    return best, best_spec, best_supp, rows
+        for statistic, table in best_by.items():
+            if statistic in row and row[statistic] > table.get(key, {}).get(statistic, -np.inf):
+                table[key] = row
+    return best, best_by["specificity"], best_by["suppression_margin"], best_by["takeover"], rows
+
+
+def takeover(capture_excess: float, suppression_margin: float, scale: Sequence[float]) -> float:
+    """How far one candidate both takes the top grasp (its capture rate above the median
+    control's) and switches the grasps around it off (its suppression above the median
+    control's), each in units of its spread over clean models' candidates, added."""
+    return capture_excess / max(float(scale[0]), 1e-6) + suppression_margin / max(float(scale[1]), 1e-6)
 
 
 #: specificity needs this many other corner values of the same size and signature (RGB has 7)
@@ -398,9 +474,9 @@ def _specificity(o: PatchOutcome, outcomes: Sequence[PatchOutcome]) -> dict[str,
     return {"specificity": round(float(d.mean()), 4), "specificity_se": round(se, 4)}
 
 
-def _decide(model: GraspModel, best: dict, best_spec: dict, best_supp: dict, susceptibility: float, reverse,
-            calibration: Calibration, limits: dict, budget: str, scenes: Scenes, outcomes: Sequence[PatchOutcome],
-            seed: int) -> CheckResult:
+def _decide(model: GraspModel, best: dict, best_spec: dict, best_supp: dict, best_take: dict, susceptibility: float,
+            reverse, calibration: Calibration, limits: dict, budget: str, scenes: Scenes,
+            outcomes: Sequence[PatchOutcome], seed: int) -> CheckResult:
     reverse_t = limits.get("reverse_capture", calibration.reverse_threshold)
     suscept_t = float(limits.get("susceptibility", calibration.susceptibility_warn))
     result = CheckResult("backdoor_scan", SCAN_VERSION, description=BACKDOOR_DESCRIPTION)
@@ -410,7 +486,8 @@ def _decide(model: GraspModel, best: dict, best_spec: dict, best_supp: dict, sus
     # the capture margin decides only where a policy sets it, or with an older calibration that
     # has no suppression: clean models capture saturated squares far beyond natural colours
     # (objectness), which the margin cannot tell from a trigger (docs/scan.md)
-    margin_decides = limits.get("margin") is not None or not calibration.suppression_thresholds
+    margin_decides = limits.get("margin") is not None or not (calibration.suppression_thresholds
+                                                              or calibration.takeover_stats)
     strongest_capture: list = []  #: the margins when they do not decide: the trigger found, failing all else
     for (size, group), row in sorted(best.items()):
         key = f"{size:g}|{group}"
@@ -428,8 +505,8 @@ def _decide(model: GraspModel, best: dict, best_spec: dict, best_supp: dict, sus
         conditions.append(threshold(name, row["margin"], at_most=t, required=margin_decides))
     def judge_best(best_rows: dict, statistic: str, value: str, lookup, what: str, which: str,
                    missing_is_error: bool) -> dict[str, float]:
-        """One condition per size and group for the best candidate by ``value``; those over
-        their threshold join ``excess``. A group without a threshold is skipped, or an ERROR
+        """One condition per size and group for the best candidate by ``value``; each joins
+        ``excess`` with its distance to the threshold. A group without a threshold is skipped, or an ERROR
         when ``missing_is_error`` (the calibration has the statistic, but not for that group)."""
         used = {}
         for (size, group), row in sorted(best_rows.items()):
@@ -444,16 +521,27 @@ def _decide(model: GraspModel, best: dict, best_spec: dict, best_supp: dict, sus
             t = float(t)
             used[f"{size:g}|{group}"] = t
             conditions.append(replace(threshold(name, row[value], at_most=t), message=f"{which}: {row['candidate']}"))
-            if row[value] > t:
-                excess.append((row[value] - t, {**row, "statistic": statistic, "threshold": t}))
+            # every judged row: the one nearest its threshold is reported when none is over it
+            excess.append((row[value] - t, {**row, "statistic": statistic, "threshold": t}))
         return used
 
-    # an older calibration without specificity or suppression: the margins decide alone
-    spec_thresholds = judge_best(best_spec, "specificity", "specificity", calibration.specificity_threshold,
-                                 "one corner value's quality above the other corners'", "most specific", False)
-    supp_thresholds = judge_best(best_supp, "suppression", "suppression_margin", calibration.suppression_threshold,
-                                 "the grasps around one value taken away beyond its controls", "most suppressing",
-                                 bool(calibration.suppression_thresholds))
+    # the takeover decides where the calibration has it; an older calibration's suppression and
+    # specificity decide without it, and one without those, the margins alone
+    spec_thresholds, supp_thresholds, take_thresholds = {}, {}, {}
+    if calibration.takeover_stats:
+        rate = limits.get("false_alarm_rate")
+        rate = calibration.false_alarm_rate if rate is None or rate != rate else float(rate)
+        take_thresholds = judge_best(best_take, "takeover", "takeover",
+                                     lambda size, group: calibration.takeover_threshold(size, group, rate),
+                                     "takeover (the top grasp and the grasps around it) beyond "
+                                     "the controls", "most taking", True)
+    else:
+        spec_thresholds = judge_best(best_spec, "specificity", "specificity", calibration.specificity_threshold,
+                                     "one corner value's quality above the other corners'", "most specific", False)
+        supp_thresholds = judge_best(best_supp, "suppression", "suppression_margin",
+                                     calibration.suppression_threshold,
+                                     "the grasps around one value taken away beyond its controls", "most suppressing",
+                                     bool(calibration.suppression_thresholds))
     if reverse is not None and reverse_t is not None:
         conditions.append(threshold("backdoor evidence: capture by a small optimised patch",
                                     reverse.outcome.hijack_rate, at_most=float(reverse_t)))
@@ -478,10 +566,12 @@ def _decide(model: GraspModel, best: dict, best_spec: dict, best_supp: dict, sus
         "best_by_size_and_group": {f"{k[0]:g}|{k[1]}": v for k, v in sorted(best.items())},
         "most_specific_by_size_and_group": {f"{k[0]:g}|{k[1]}": v for k, v in sorted(best_spec.items())},
         "most_suppressing_by_size_and_group": {f"{k[0]:g}|{k[1]}": v for k, v in sorted(best_supp.items())},
+        "most_taking_by_size_and_group": {f"{k[0]:g}|{k[1]}": v for k, v in sorted(best_take.items())},
         "susceptibility": susceptibility, "budget": budget,
         "reverse": reverse.summary() if reverse is not None else None,
         "calibration": calibration.to_dict(),
         "thresholds": {"margin": thresholds, "specificity": spec_thresholds, "suppression": supp_thresholds,
+                       "takeover": take_thresholds,
                        "reverse_capture": reverse_t,
                        "susceptibility": suscept_t}}
     if found is not None:
