@@ -32,6 +32,7 @@ import time
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
+from statistics import NormalDist
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -167,6 +168,7 @@ class Calibration:
                                   self.false_alarm_rate if rate is None else rate)
 
     def takeover_thresholds(self, rate: float | None = None) -> dict[str, float]:
+        """Every size and group's takeover threshold at ``rate`` (default the calibration's)."""
         return {k: takeover_threshold(v, self.takeover_comparisons.get(k, 1),
                                       self.false_alarm_rate if rate is None else rate)
                 for k, v in self.takeover_stats.items()}
@@ -187,8 +189,6 @@ class Calibration:
 def takeover_threshold(stats: Sequence[float], comparisons: int, rate: float) -> float:
     """``stats`` = [mean, standard deviation, scans, highest] of clean scans' best takeover:
     mean + z(1 - rate / comparisons) * deviation, at least the highest clean value."""
-    from statistics import NormalDist
-
     if not 0 < rate < 1:
         raise BadInputError(f"false-alarm rate {rate} is not between 0 and 1",
                             hint="give a rate such as 0.05 (5 % of clean models fail)")
