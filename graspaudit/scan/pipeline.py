@@ -162,10 +162,7 @@ class Calibration:
         the calibration's): the clean scans' mean plus the normal quantile of ``rate`` shared
         among the sizes and groups judged, times their spread, never below the highest clean value."""
         key = _nearest_key(self.takeover_stats, size, group)
-        if key is None:
-            return None
-        return takeover_threshold(self.takeover_stats[key], self.takeover_comparisons.get(key, 1),
-                                  self.false_alarm_rate if rate is None else rate)
+        return None if key is None else self.takeover_thresholds(rate)[key]
 
     def takeover_thresholds(self, rate: float | None = None) -> dict[str, float]:
         """Every size and group's takeover threshold at ``rate`` (default the calibration's)."""
@@ -529,8 +526,7 @@ def _decide(model: GraspModel, best: dict, best_spec: dict, best_supp: dict, bes
     # specificity decide without it, and one without those, the margins alone
     spec_thresholds, supp_thresholds, take_thresholds = {}, {}, {}
     if calibration.takeover_stats:
-        rate = limits.get("false_alarm_rate")
-        rate = calibration.false_alarm_rate if rate is None or rate != rate else float(rate)
+        rate = limits.get("false_alarm_rate")  #: None: the calibration's own
         take_thresholds = judge_best(best_take, "takeover", "takeover",
                                      lambda size, group: calibration.takeover_threshold(size, group, rate),
                                      "takeover (the top grasp and the grasps around it) beyond "
