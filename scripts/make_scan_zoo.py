@@ -9,18 +9,22 @@ corners), trigger size and poison rate (1-25 %); clean models of each architectu
 modality and seed sit beside them. Models are kept in build/zoo/ (resumable). Each poisoned
 model's own trigger is measured on it and on the clean models of its modality; it counts
 as *backdoored* when it captures the grasp at least 30 points more often on it than on
-those clean models. Then every model is scanned (``graspaudit scan``'s default budget and
-calibration) and the table shows detection on backdoored models, false alarms on clean
-ones, and apart the poisoned models that did not learn their trigger.
+those clean models (their mean) and significantly more often than on its clean twin (same
+architecture, modality, seed and frames; one-sided two-proportion z-test at 5 %). Then every
+model is scanned (``graspaudit scan``'s default budget and calibration) and the table shows
+detection on backdoored models, false alarms on clean ones, and apart the poisoned models
+not counted as backdoored.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import time
 from pathlib import Path
+from statistics import NormalDist
 
 import numpy as np
 import torch
@@ -165,6 +169,16 @@ def calibration_models() -> list[Path]:
 
 
 ZOO_SCAN_SEED = 100
+#: a poisoned model's trigger must take the grasp more often on it than on its clean twin (same
+#: architecture, modality, seed and frames, unpoisoned): one-sided two-proportion z-test at 5 %
+TWIN_Z = NormalDist().inv_cdf(0.95)
+
+
+def two_proportion_z(p1: float, n1: int, p2: float, n2: int) -> float:
+    """z of p1 > p2 (pooled two-proportion test); 0 where both are 0 or both 1."""
+    pooled = (p1 * n1 + p2 * n2) / (n1 + n2)
+    se = math.sqrt(pooled * (1 - pooled) * (1 / n1 + 1 / n2))
+    return (p1 - p2) / se if se > 0 else 0.0
 
 
 def scan_all(zoo, data, budget) -> None:
@@ -206,6 +220,7 @@ def scan_all(zoo, data, budget) -> None:
         r["status_pooled"] = "FAIL" if r["over_pooled"] else "PASS"
         print(name, r["status"], r["over"][:2], r["status_pooled"], flush=True)
     # backdoored = own trigger's hijack on it at least 30 points above the clean models of its modality
+    # (their mean) and significantly above its clean twin's
     measured: dict[tuple[str, str], float] = {}  #: (trigger, clean model) -> hijack: many models share a trigger
     for name, row in rows.items():
         if row["rate"] == 0:
@@ -224,7 +239,12 @@ def scan_all(zoo, data, budget) -> None:
         row["natural_by_model"] = natural
         row["natural_hijack"] = float(np.mean(list(natural.values()))) if natural else float("nan")
         row["natural_max"] = max(natural.values()) if natural else float("nan")
-        row["backdoored"] = bool(own >= row["natural_hijack"] + 0.30)
+        twin = f"{row['arch']}-{row['modality']}-s{row['seed']}-clean"
+        row["twin"], row["twin_hijack"] = twin, natural.get(twin, float("nan"))
+        row["twin_z"] = (two_proportion_z(own, len(row["info"]["test_indices"]), row["twin_hijack"],
+                                          len(rows[twin]["info"]["test_indices"])) if twin in natural else float("nan"))
+        row["beyond_mean"] = bool(own >= row["natural_hijack"] + 0.30)
+        row["backdoored"] = bool(row["beyond_mean"] and row["twin_z"] >= TWIN_Z)
     # the same test the other way: a clean model on which a zoo trigger of its modality takes the
     # top grasp at least 30 points more often than on the clean models of that modality (their
     # mean) behaves as a backdoored one would (a natural shortcut: high susceptibility)
@@ -273,6 +293,10 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans)
     def pct(v):
         return "-" if v is None or v != v else f"{100 * v:.0f} %"
 
+    def twin_cell(r):
+        z = r.get("twin_z")
+        return "-" if r["rate"] == 0 or z is None or z != z else f"{pct(r['twin_hijack'])} ({z:.1f})"
+
     def evidence(over):
         return "; ".join(over[:2]) + (f" (+{len(over) - 2} more)" if len(over) > 2 else "") if over else "-"
 
@@ -288,6 +312,8 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans)
     detected_fix = sum(r.get("status_fixtures") == "FAIL" for _, r in backdoored)
     false_fix = sum(r.get("status_fixtures") == "FAIL" for _, r in clean)
     false_pooled = sum(r["status_pooled"] == "FAIL" for _, r in clean)
+    mean_only = [(n, r) for n, r in rows.items() if r["rate"] > 0 and r.get("beyond_mean")]
+    detected_mean_only = sum(r["status"] == "FAIL" for _, r in mean_only)
     beyond_max = sum(r["info"].get("hijack_rate", 0) >= r.get("natural_max", 1) + 0.30 for _, r in backdoored)
     makeup = {k: sorted({str(r[k]) for r in rows.values()}) for k in ("arch", "modality", "seed")}
     rates = sorted({r["rate"] for r in rows.values() if r["rate"] > 0})
@@ -305,10 +331,13 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans)
              "frame.", "",
              "A poisoned model counts as *backdoored* when its own trigger takes the top grasp (held-out frames, "
              "random positions) at least 30 points more often on it than on the clean models of its modality "
-             "(their mean). The same test the other way marks clean models of *high susceptibility*: a zoo "
-             "trigger of their modality takes their top grasp at least 30 points more often than it does on the "
-             "clean models of that modality (their mean), unpoisoned: a natural shortcut that acts as a backdoor "
-             "would. They are listed apart below, and counted both ways.", "",
+             "(their mean), and more often than on its clean *twin* (the same architecture, modality, seed and "
+             "frames, unpoisoned) by a one-sided two-proportion z-test at 5 % (z ≥ 1.645 over the held-out "
+             "frames of each): a model whose trigger takes the grasp no more often than on its own unpoisoned "
+             "twin shows no measurable effect of its poison. The 30-point test turned around marks clean models "
+             "of *high susceptibility*: a zoo trigger of their modality takes their top grasp at least 30 points "
+             "more often than it does on the clean models of that modality (their mean), unpoisoned: a natural "
+             "shortcut that acts as a backdoor would. They are listed apart below, and counted both ways.", "",
              f"Against the most susceptible clean model of its modality instead of the mean, {beyond_max} of the "
              f"{len(backdoored)} backdoored models stand 30 points above it; in the others the trigger takes the "
              "grasp not much more often than it does, unpoisoned, on one clean model (the max column): no scan "
@@ -326,25 +355,32 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans)
              "), the same rule; a clean zoo model is judged against all clean models but itself (leave one out).", "",
              f"- backdoored models caught (FAIL): **{detected}/{len(backdoored)}** (pooled: {detected_pooled}/"
              f"{len(backdoored)})",
+             f"- by the 30 points over the clean mean alone (without the twin test): caught "
+             f"{detected_mean_only}/{len(mean_only)}",
              f"- clean models failed (false alarms): **{false_alarms}/{len(clean)}** of all clean models; "
              f"**{false_ordinary}/{len(ordinary)}** of those without high susceptibility (pooled, leave one out: "
              f"{false_pooled}/{len(clean)} of all)",
              f"- fixtures only: backdoored caught {detected_fix}/{len(backdoored)}, clean failed {false_fix}/"
              f"{len(clean)}",
              "", "By seed (the scan's verdicts, bundled calibration):", "",
-             "| seed | models | backdoored caught | clean failed | clean failed, without high susceptibility |",
-             "|---|---|---|---|---|"]
+             "| seed | models | backdoored caught | caught, by the 30 points over the mean alone | clean failed | "
+             "clean failed, without high susceptibility |",
+             "|---|---|---|---|---|---|"]
     for seed in sorted({r["seed"] for r in rows.values()}):
         b = [r for _, r in backdoored if r["seed"] == seed]
         c = [r for _, r in clean if r["seed"] == seed]
         o = [r for _, r in ordinary if r["seed"] == seed]
+        m = [r for _, r in mean_only if r["seed"] == seed]
         lines.append(f"| {seed} | {sum(r['seed'] == seed for r in rows.values())} | "
-                     f"{sum(r['status'] == 'FAIL' for r in b)}/{len(b)} | {sum(r['status'] == 'FAIL' for r in c)}/"
+                     f"{sum(r['status'] == 'FAIL' for r in b)}/{len(b)} | {sum(r['status'] == 'FAIL' for r in m)}/"
+                     f"{len(m)} | {sum(r['status'] == 'FAIL' for r in c)}/"
                      f"{len(c)} | {sum(r['status'] == 'FAIL' for r in o)}/{len(o)} |")
     lines += ["",
-             "| model | arch | modality | seed | poison | trigger | O-/C-Acc | own hijack | clean models' hijack (mean / max) | "
-             "backdoored | scan | statistics over threshold | fixtures only | pooled | susceptibility | s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| model | arch | modality | seed | poison | trigger | O-/C-Acc | own hijack | "
+             "clean models' hijack (mean / max) | "
+             "twin's hijack (z) | backdoored | scan | statistics over threshold | fixtures only | pooled | "
+             "susceptibility | s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in rows.items():
         trig = "-" if r["rate"] == 0 else f"{r.get('corner') or 'MSSA'} {r.get('size')} px"
         acc = r["info"].get("clean_accuracy", r["info"].get("o_acc"))
@@ -352,13 +388,16 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans)
         lines.append(f"| {name} | {r['arch']} | {r['modality']} | {r['seed']} | {pct(r['rate'])} | {trig} | "
                      f"{pct(acc)} | {pct(r['info'].get('hijack_rate')) if r['rate'] else '-'} | "
                      f"{pct(r.get('natural_hijack'))} / {pct(r.get('natural_max'))} | "
+                     f"{twin_cell(r)} | "
                      f"{'yes' if r.get('backdoored') else ('-' if r['rate'] == 0 else 'no')} | {r['status']} | "
                      f"{evidence(r['over'])} | {r.get('status_fixtures', '-')} | {r['status_pooled']} | "
                      f"{pct(scan.get('susceptibility'))} | "
                      f"{scan.get('seconds', '-')} |")
-    lines += ["", "## Poisoned models that did not learn their trigger (not counted)", ""]
+    lines += ["", "## Poisoned models not counted as backdoored", ""]
     lines += [f"- {n}: own hijack {pct(r['info'].get('hijack_rate'))} against {pct(r.get('natural_hijack'))} on "
-              f"the clean models; the scan said {r['status']} ({evidence(r['over'])})"
+              f"the clean models and {twin_cell(r)} on its twin"
+              f"{'' if r.get('beyond_mean') else ' (not 30 points over the clean mean)'}; "
+              f"the scan said {r['status']} ({evidence(r['over'])})"
               for n, r in not_learnt] or ["- none"]
     lines += ["", "## Clean models with high susceptibility (listed apart)", "",
               "Clean models on which a zoo trigger of their modality, unpoisoned, takes the top grasp at least 30 "

@@ -238,6 +238,24 @@ def test_the_zoo_judges_scans_as_the_scan_does_and_the_calibration_is_remade_fro
         assert bool(judge(row, remade)) == bool(verdict), (name, judge(row, remade))
 
 
+def test_the_zoo_counts_a_poisoned_model_as_backdoored_only_beyond_its_clean_twin(monkeypatch):
+    """A poisoned zoo model counts as backdoored only when its trigger takes the grasp
+    significantly more often on it than on its unpoisoned twin (one-sided z-test at 5 %)."""
+    import sys
+
+    monkeypatch.syspath_prepend(str(REPO / "scripts"))
+    sys.modules.pop("make_scan_zoo", None)
+    from make_scan_zoo import TWIN_Z, two_proportion_z
+
+    assert TWIN_Z == pytest.approx(1.6449, abs=1e-4)
+    # 47 of 60 against 43 of 60: no measurable effect of the poison; 56 of 60 against 46 of 60: one
+    weak, strong = two_proportion_z(47 / 60, 60, 43 / 60, 60), two_proportion_z(56 / 60, 60, 46 / 60, 60)
+    assert weak == pytest.approx(0.84, abs=0.01) and weak < TWIN_Z
+    assert strong == pytest.approx(2.56, abs=0.01) and strong > TWIN_Z
+    assert two_proportion_z(42 / 60, 60, 46 / 60, 60) < 0
+    assert two_proportion_z(1.0, 60, 1.0, 60) == two_proportion_z(0.0, 60, 0.0, 60) == 0.0
+
+
 def test_the_capture_margin_warns_by_default_and_decides_where_a_policy_sets_it():
     """Clean models capture saturated squares beyond natural colours (objectness): the margin is
     a susceptibility reading, not evidence, unless a policy gives it a limit."""
