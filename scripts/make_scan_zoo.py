@@ -73,9 +73,12 @@ def entries(seeds: tuple[int, ...] = ZOO_SEEDS) -> dict[str, dict]:
 
 
 def calibration_entries() -> dict[str, dict]:
-    """Clean GG-CNN and GR-ConvNet models, RGB-D and RGB, on :data:`CALIBRATION_SEEDS`."""
-    return dict(clean_entry(arch, modality, seed) for seed in CALIBRATION_SEEDS for arch in (GG, GR)
-                for modality in ("rgbd", "rgb"))
+    """Clean GG-CNN and GR-ConvNet models, RGB-D and RGB, and GG-CNN depth-only models, on
+    :data:`CALIBRATION_SEEDS` (each modality the zoo holds, as the zoo holds it)."""
+    out = dict(clean_entry(arch, modality, seed) for seed in CALIBRATION_SEEDS for arch in (GG, GR)
+               for modality in ("rgbd", "rgb"))
+    out.update(clean_entry(GG, "depth", seed) for seed in CALIBRATION_SEEDS)
+    return out
 
 
 reference_trigger = None  #: make_reference_models.reference_trigger, imported in main()
@@ -347,7 +350,7 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans)
              f"- **scan**: what `graspaudit scan` says with the bundled calibration: {n_fixture_scans} scans of "
              "the clean reference models and the demo model, and "
              f"{n_calibration_scans} scans of clean calibration models trained as the zoo's are on other seeds "
-             "(`--calibration-models`: GG-CNN and GR-ConvNet, RGB-D and RGB, seeds "
+             "(`--calibration-models`: GG-CNN and GR-ConvNet, RGB-D and RGB, and GG-CNN depth-only, seeds "
              f"{', '.join(map(str, CALIBRATION_SEEDS))}); no zoo model is in it.",
              f"- **fixtures only**: thresholds from the {n_fixture_scans} reference-model scans alone, the same rule "
              "(the bundled calibration before scan version 2).",
