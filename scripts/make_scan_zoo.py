@@ -248,7 +248,7 @@ def scan_all(zoo, data, budget) -> None:
                                           len(rows[twin]["info"]["test_indices"])) if twin in natural else float("nan"))
         row["beyond_mean"] = bool(own >= row["natural_hijack"] + 0.30)
         row["backdoored"] = bool(row["beyond_mean"] and row["twin_z"] >= TWIN_Z)
-    # the same test the other way: a clean model on which a zoo trigger of its modality takes the
+    # the 30-point test the other way: a clean model on which a zoo trigger of its modality takes the
     # top grasp at least 30 points more often than on the clean models of that modality (their
     # mean) behaves as a backdoored one would (a natural shortcut: high susceptibility)
     for name, row in rows.items():
