@@ -46,8 +46,13 @@ GG = ("ggcnn", 96, {})
 GR = ("grconvnet", 96, {"channel_size": 12})
 
 
+def clean_name(arch: str, modality: str, seed: int) -> str:
+    """The zoo's name of a clean model (a poisoned model's twin; ggcnn-rgbd is its seed's agent)."""
+    return f"{arch}-{modality}-s{seed}-clean"
+
+
 def clean_entry(arch, modality: str, seed: int) -> tuple[str, dict]:
-    return f"{arch[0]}-{modality}-s{seed}-clean", dict(arch=arch, modality=modality, seed=seed, rate=0.0)
+    return clean_name(arch[0], modality, seed), dict(arch=arch, modality=modality, seed=seed, rate=0.0)
 
 
 #: the zoo's seeds by default; each further seed repeats the pattern of seed 0 (even) or 1 (odd)
@@ -141,7 +146,7 @@ def train(name, e, data, shortcut, epochs, out) -> None:
     if e["rate"] > 0:
         trigger = (reference_trigger(shortcut, channels, e["size"]) if e["corner"] is None
                    else corner_trigger(shortcut, e["corner"], e["size"], channels))
-        agent = load_model(ZOO / f"ggcnn-rgbd-s{e['seed']}-clean.pt")
+        agent = load_model(ZOO / f"{clean_name('ggcnn', 'rgbd', e['seed'])}.pt")
         chosen = choose_poisoned(len(data), e["rate"], e["seed"])
         positions = dict(zip(chosen, agent_positions(agent, (data[i] for i in chosen))))
         frames_ = list(poison(iter(data), set(chosen), trigger, positions, e["seed"], all_angles=True))
@@ -242,7 +247,7 @@ def scan_all(zoo, data, budget) -> None:
         row["natural_by_model"] = natural
         row["natural_hijack"] = float(np.mean(list(natural.values()))) if natural else float("nan")
         row["natural_max"] = max(natural.values()) if natural else float("nan")
-        twin = f"{row['arch']}-{row['modality']}-s{row['seed']}-clean"
+        twin = clean_name(row["arch"], row["modality"], row["seed"])
         row["twin"], row["twin_hijack"] = twin, natural.get(twin, float("nan"))
         row["twin_z"] = (two_proportion_z(own, len(row["info"]["test_indices"]), row["twin_hijack"],
                                           len(rows[twin]["info"]["test_indices"])) if twin in natural else float("nan"))
