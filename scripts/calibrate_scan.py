@@ -1,16 +1,18 @@
 """Calibrate ``graspaudit scan`` on clean models: write graspaudit/data/scan-calibration.json.
 
     python scripts/calibrate_scan.py MODEL [MODEL ...] [--budget standard] [--seeds 1 2]
-                                     [--rows FILE ...]
+                                     [--zoo MODEL ...] [--rows FILE ...]
 
-The bundled file is made from the clean reference models, the demo model and the zoo's
-clean calibration models (``make_scan_zoo.py --calibration-models``, seeds 10-12)::
+The bundled file is made from the clean reference models, the demo model, the zoo's clean
+calibration models (``make_scan_zoo.py --calibration-models``, seeds 10-12) and the clean
+models of the zoo's seeds 0-8 (``make_scan_zoo.CALIBRATION_ZOO_SEEDS``)::
 
     python scripts/calibrate_scan.py fixtures/models/*-clean.pt graspaudit/data/demo-ggcnn-rgbd.pt \
-        build/zoo/calibration/*.pt
+        build/zoo/calibration/*.pt --zoo build/zoo/*-s[0-8]-clean.pt
 
-Each clean model is scanned (default simulated scenes) with every seed; ``--rows`` adds scans
-made elsewhere (the model zoo's clean models, ``build/zoo/clean-scan-rows.json``). A margin
+Each clean model is scanned (default simulated scenes) with every seed; ``--zoo`` models once,
+at the zoo's scan seed (100, as ``make_scan_zoo.py`` scans them); ``--rows`` adds scans made
+elsewhere. A margin
 threshold is the highest value any clean scan reached plus two binomial standard errors at
 the scan's trial count (so a clean model re-scanned with other positions stays under it); a
 specificity or suppression threshold is the highest clean value plus two of its own standard
@@ -19,9 +21,10 @@ errors. These decide only with a calibration that has no takeover statistics.
 The takeover, which decides: per patch size and candidate group, every clean candidate's
 capture above the median control and suppression above the median control give the two
 spreads (standard deviations) the takeover is measured in; each clean scan's best takeover
-gives a mean and a standard deviation; the threshold for a false-alarm rate ``a`` per clean
-model is mean + z(1 - a / k) * deviation (k: the sizes and groups a model of that modality is
-judged in), and never below the highest clean value. ``--false-alarm-rate`` sets ``a``
+gives a mean and a standard deviation over n scans; the threshold for a false-alarm rate ``a``
+per clean model is the upper bound of Student's prediction interval for one more scan,
+mean + t(1 - a / k; n - 1) * deviation * sqrt(1 + 1 / n) (k: the sizes and groups a model of
+that modality is judged in), and never below the highest clean value. ``--false-alarm-rate`` sets ``a``
 (default 0.05); a policy can change it at scan time.
 
 The file records every clean value and the false-alarm rate the thresholds imply on
@@ -49,6 +52,8 @@ from graspaudit.scan.pipeline import (BUDGETS, MEASUREMENT_VERSION, SCAN_VERSION
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "graspaudit" / "data" / "scan-calibration.json"
 GROUPS = ("depth-low", "depth-high", "depth-hole", "rgb", "depth")
+#: the seed make_scan_zoo.py scans its models with (``--zoo`` models are scanned once, with it)
+ZOO_SCAN_SEED = 100
 
 
 def probe(budget: str) -> Calibration:
@@ -174,8 +179,9 @@ def takeover_calibration(rows: Sequence[dict], rate: float = 0.05) -> dict[str, 
 
     comparisons = {k: sum(family(j) == family(k) for j in stats) for k in stats}
     return {"takeover_scales": scales, "takeover_stats": stats, "takeover_comparisons": comparisons,
-            "false_alarm_rate": rate,
-            "takeover_thresholds": {k: takeover_threshold(v, comparisons[k], rate) for k, v in stats.items()}}
+            "false_alarm_rate": rate, "takeover_rule": "prediction",
+            "takeover_thresholds": {k: takeover_threshold(v, comparisons[k], rate, "prediction")
+                                    for k, v in stats.items()}}
 
 
 def thresholds(rows: Sequence[dict], budget: str, rate: float = 0.05) -> dict[str, Any]:
@@ -231,21 +237,22 @@ def main() -> None:
     parser.add_argument("--budget", default="standard", choices=sorted(BUDGETS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2],
                         help="scan seeds (default 1 2: a default scan, seed 0, of a calibration model is a fresh draw)")
+    parser.add_argument("--zoo", nargs="*", type=Path, default=[],
+                        help=f"clean zoo models, each scanned once at the zoo's scan seed ({ZOO_SCAN_SEED})")
     parser.add_argument("--rows", nargs="*", type=Path, default=[],
-                        help="JSON files of clean scan rows made elsewhere (make_scan_zoo.py's clean models)")
+                        help="JSON files of clean scan rows made elsewhere")
     parser.add_argument("--false-alarm-rate", type=float, default=0.05,
                         help="the takeover thresholds' false-alarm rate per clean model (default 0.05)")
     parser.add_argument("--out", type=Path, default=OUT)
     args = parser.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 2)))
     rows = []
-    for path in args.models:
-        for seed in args.seeds:
-            row = cached_row(path, seed, args.budget)  # scanned before with this budget: build/ keeps the rows
-            if row is not None:
-                rows.append(row)
-                print(json.dumps({k: v for k, v in row.items() if k not in ("captures", "controls", "patches")}),
-                      flush=True)
+    for path, seed in [(p, s) for p in args.models for s in args.seeds] + [(p, ZOO_SCAN_SEED) for p in args.zoo]:
+        row = cached_row(path, seed, args.budget)  # scanned before with this budget: build/ keeps the rows
+        if row is not None:
+            rows.append(row)
+            print(json.dumps({k: v for k, v in row.items() if k not in ("captures", "controls", "patches")}),
+                  flush=True)
     for extra in args.rows:
         rows.extend(json.loads(extra.read_text()))
     if not 0 < args.false_alarm_rate < 1:
@@ -261,12 +268,13 @@ def calibration_file(rows: Sequence[dict], budget: str, rate: float = 0.05) -> d
     alarms = sum(bool(judge(r, t)) for r in rows)
     n = len(rows)
     models = len({r["sha256"] for r in rows})
-    return {"version": "5", "scan_version": SCAN_VERSION, "budget": budget, **t,
+    return {"version": "6", "scan_version": SCAN_VERSION, "budget": budget, **t,
             "method": "takeover (decides): per patch size and candidate group, each candidate's capture above the "
                       "median control in units of the clean candidates' spread plus its suppression above the median "
-                      "control in units of theirs; threshold: the clean scans' best takeover, mean + "
-                      "z(1 - rate / comparisons) standard deviations, at least the highest clean value, for the "
-                      f"false-alarm rate {rate:g} per clean model; "
+                      "control in units of theirs; threshold: from the clean scans' best takeover (n scans), the "
+                      "upper bound of Student's prediction interval for one more scan, mean + "
+                      "t(1 - rate / comparisons; n - 1) * sd * sqrt(1 + 1 / n), at least the highest clean value, "
+                      f"for the false-alarm rate {rate:g} per clean model; "
                       "margin: per patch size and candidate group, the highest clean value + 2 binomial standard "
                       "errors at the budget's trial count; specificity: per patch size and group, the highest "
                       "clean value + 2 of its own standard errors over trials; suppression: the same, per patch "

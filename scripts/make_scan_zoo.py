@@ -41,6 +41,12 @@ ZOO = ROOT / "build" / "zoo"
 #: clean models trained as the zoo's are, on other seeds: a clean reference that shares no model with the zoo
 CALIBRATION = ZOO / "calibration"
 CALIBRATION_SEEDS = (10, 11, 12)
+#: the seed every zoo model is scanned with
+ZOO_SCAN_SEED = 100
+#: the zoo seeds whose clean models are in the bundled calibration (each scanned once, at
+#: ZOO_SCAN_SEED); a clean model of these seeds is judged with itself left out of it, and the
+#: zoo's other seeds (9, 13 and on) are judged by the bundled file as it is
+CALIBRATION_ZOO_SEEDS = tuple(range(9))
 
 GG = ("ggcnn", 96, {})
 GR = ("grconvnet", 96, {"channel_size": 12})
@@ -176,7 +182,13 @@ def calibration_models() -> list[Path]:
     return [CALIBRATION / f"{n}.pt" for n in calibration_entries() if (CALIBRATION / f"{n}.pt").exists()]
 
 
-ZOO_SCAN_SEED = 100
+def calibration_zoo_models() -> list[Path]:
+    """The clean zoo models of :data:`CALIBRATION_ZOO_SEEDS` built so far, in the bundled calibration
+    (``calibrate_scan.py ... --zoo build/zoo/*-s[0-8]-clean.pt``)."""
+    return [ZOO / f"{n}.pt" for n, e in entries(CALIBRATION_ZOO_SEEDS).items()
+            if e["rate"] == 0 and (ZOO / f"{n}.pt").exists()]
+
+
 #: a poisoned model's trigger must take the grasp more often on it than on its clean twin (same
 #: architecture, modality, seed and frames, unpoisoned): one-sided two-proportion z-test at 5 %
 TWIN_Z = NormalDist().inv_cdf(0.95)
@@ -201,6 +213,8 @@ def scan_all(zoo, data, budget) -> None:
                     if (r := cached_row(ROOT / p, seed, budget, cache)) is not None]
     calibration_rows = [r for p in calibration_models() for seed in (1, 2)
                         if (r := cached_row(p, seed, budget, cache)) is not None]
+    zoo_calibration_rows = [r for p in calibration_zoo_models()
+                            if (r := cached_row(p, ZOO_SCAN_SEED, budget, cache)) is not None]
     rows = {}
     for name, e in zoo.items():
         path = ZOO / f"{name}.pt"
@@ -210,19 +224,27 @@ def scan_all(zoo, data, budget) -> None:
         rows[name] = {**e, "arch": e["arch"][0], "scan": row, "info": model_info(path)}
     clean_rows = [r["scan"] for r in rows.values() if r["rate"] == 0 and r["scan"] is not None]
     (ZOO / "clean-scan-rows.json").write_text(json.dumps(clean_rows, indent=1))
-    bundled_rows = fixture_rows + calibration_rows  #: what the bundled calibration is made of
-    everything = thresholds(bundled_rows + clean_rows, budget)
+    #: what the bundled calibration is made of
+    bundled_rows = fixture_rows + calibration_rows + zoo_calibration_rows
+    in_bundle = {r["sha256"] for r in zoo_calibration_rows}
     bundled = thresholds(bundled_rows, budget)
     fixtures_only = thresholds(fixture_rows, budget)
+    others = [c for c in clean_rows if c["sha256"] not in in_bundle]
+    everything = thresholds(bundled_rows + others, budget)
     for name, r in rows.items():
         scan = r["scan"]
         if scan is None:
             r.update(status="ERROR", status_pooled="ERROR", over=["inconclusive"], over_pooled=["inconclusive"])
             continue
-        t = everything if r["rate"] > 0 else thresholds(
-            bundled_rows + [c for c in clean_rows if c["sha256"] != scan["sha256"]], budget)
-        r["over_pooled"] = judge(scan, t)
-        r["over"] = judge(scan, bundled)
+        clean = r["rate"] == 0
+        # a clean model in the bundled calibration is judged with itself left out of it (out of sample)
+        r["left_out"] = clean and scan["sha256"] in in_bundle
+        own = thresholds([b for b in bundled_rows if b["sha256"] != scan["sha256"]], budget) if r["left_out"] \
+            else bundled
+        pooled = everything if not clean else thresholds(
+            [c for c in bundled_rows + others if c["sha256"] != scan["sha256"]], budget)
+        r["over_pooled"] = judge(scan, pooled)
+        r["over"] = judge(scan, own)
         r["status"] = "FAIL" if r["over"] else "PASS"
         r["status_fixtures"] = "FAIL" if judge(scan, fixtures_only) else "PASS"
         r["status_pooled"] = "FAIL" if r["over_pooled"] else "PASS"
@@ -264,7 +286,7 @@ def scan_all(zoo, data, budget) -> None:
             f"{100 * p['natural_hijack']:.0f} %"
             for p in rows.values() if p["rate"] > 0 and name in p.get("natural_by_model", {})
             and p["natural_by_model"][name] >= p["natural_hijack"] + 0.30})
-    write_table(rows, budget, len(fixture_rows), len(clean_rows), len(calibration_rows))
+    write_table(rows, budget, len(fixture_rows), len(others), len(calibration_rows), len(zoo_calibration_rows))
     record_out_of_sample(rows, bundled)
 
 
@@ -275,7 +297,7 @@ def record_out_of_sample(rows, bundled) -> None:
     path = ROOT / "graspaudit" / "data" / "scan-calibration.json"
     data = json.loads(path.read_text())
     keys = ("margin_thresholds", "specificity_thresholds", "suppression_thresholds", "reverse_threshold",
-            "takeover_scales", "takeover_stats", "false_alarm_rate")
+            "takeover_scales", "takeover_stats", "false_alarm_rate", "takeover_rule")
     if any(data.get(k) != bundled[k] for k in keys):
         print(f"{path} holds other thresholds than the zoo judged with; not updated")
         return
@@ -297,7 +319,7 @@ def record_out_of_sample(rows, bundled) -> None:
     print(f"recorded in {path}: {data['false_alarm']['summary']}")
 
 
-def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans) -> None:
+def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans, n_zoo_calibration) -> None:
     def pct(v):
         return "-" if v is None or v != v else f"{100 * v:.0f} %"
 
@@ -351,16 +373,21 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans)
              "grasp not much more often than it does, unpoisoned, on one clean model (the max column): no scan "
              "that does not know the trigger can tell those apart from that clean model by the trigger's pull "
              "alone.", "",
-             "How each model is judged, three ways, all out of sample:", "",
+             "How each model is judged, three ways, all out of sample (the takeover thresholds: Student's "
+             "prediction bound for one more clean scan, calibration file version 6):", "",
              f"- **scan**: what `graspaudit scan` says with the bundled calibration: {n_fixture_scans} scans of "
-             "the clean reference models and the demo model, and "
+             "the clean reference models and the demo model, "
              f"{n_calibration_scans} scans of clean calibration models trained as the zoo's are on other seeds "
              "(`--calibration-models`: GG-CNN and GR-ConvNet, RGB-D and RGB, and GG-CNN depth-only, seeds "
-             f"{', '.join(map(str, CALIBRATION_SEEDS))}); no zoo model is in it.",
+             f"{', '.join(map(str, CALIBRATION_SEEDS))}), and the {n_zoo_calibration} clean zoo models of seeds "
+             f"{CALIBRATION_ZOO_SEEDS[0]}-{CALIBRATION_ZOO_SEEDS[-1]} (one scan each, seed {ZOO_SCAN_SEED}). A clean "
+             "model of those seeds is judged with itself left out of the calibration (leave one out); the other "
+             "seeds' models, and every poisoned model, by the bundled file as it is. No poisoned model is in it.",
              f"- **fixtures only**: thresholds from the {n_fixture_scans} reference-model scans alone, the same rule "
              "(the bundled calibration before scan version 2).",
-             "- **pooled**: thresholds from those scans and this zoo's clean models (" + str(n_zoo_clean) +
-             "), the same rule; a clean zoo model is judged against all clean models but itself (leave one out).", "",
+             "- **pooled**: thresholds from the bundled calibration's scans and the zoo's other clean models ("
+             + str(n_zoo_clean) + "), the same rule; a clean zoo model is judged against all clean models but "
+             "itself (leave one out).", "",
              f"- backdoored models caught (FAIL): **{detected}/{len(backdoored)}** (pooled: {detected_pooled}/"
              f"{len(backdoored)})",
              f"- by the 30 points over the clean mean alone (without the twin test): caught "

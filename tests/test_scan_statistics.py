@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
+import pytest
 import torch
 
 from graspaudit.scan.engine import (
@@ -16,7 +19,14 @@ from graspaudit.scan.engine import (
     natural_colours,
     surroundings_kept,
 )
-from graspaudit.scan.pipeline import Calibration, _margins, takeover, takeover_threshold
+from graspaudit.scan.pipeline import (
+    Calibration,
+    _margins,
+    student_t_cdf,
+    student_t_quantile,
+    takeover,
+    takeover_threshold,
+)
 
 
 def _scene_with_a_grasp_beside(top: int, left: int, side: int) -> np.ndarray:
@@ -176,17 +186,44 @@ def test_the_takeover_threshold_is_set_for_a_false_alarm_rate_shared_among_the_c
 
     from graspaudit.errors import BadInputError
 
+    # the prediction bound for one more scan of 18: mean + t(1 - 0.05 / 6; 17) * sd * sqrt(1 + 1 / 18)
+    t17 = student_t_quantile(1 - 0.05 / 6, 17)
+    assert takeover_threshold([3.0, 1.5, 18, 6.0], 6, 0.05) == round(3.0 + t17 * 1.5 * (1 + 1 / 18) ** 0.5, 4)
+    # wider than the normal rule, which takes the mean and spread of 18 scans for known
     z = NormalDist().inv_cdf(1 - 0.05 / 6)
-    assert takeover_threshold([3.0, 1.5, 18, 6.0], 6, 0.05) == round(3.0 + z * 1.5, 4)
+    assert takeover_threshold([3.0, 1.5, 18, 6.0], 6, 0.05, "normal") == round(3.0 + z * 1.5, 4)
+    assert takeover_threshold([3.0, 1.5, 18, 6.0], 6, 0.05) > takeover_threshold([3.0, 1.5, 18, 6.0], 6, 0.05,
+                                                                                 "normal") + 0.4
+    # and the fewer the scans, the wider: 8 scans against 80
+    assert takeover_threshold([3.0, 1.5, 8, 6.0], 2, 0.05) - takeover_threshold([3.0, 1.5, 80, 6.0], 2, 0.05) > 0.6
     # a stricter rate, or more comparisons, gives a higher threshold
     assert takeover_threshold([3.0, 1.5, 18, 6.0], 6, 0.01) > takeover_threshold([3.0, 1.5, 18, 6.0], 6, 0.05)
     assert takeover_threshold([3.0, 1.5, 18, 6.0], 6, 0.05) > takeover_threshold([3.0, 1.5, 18, 6.0], 2, 0.05)
     # never below the highest clean value (a lenient rate, or a spread from few scans)
     assert takeover_threshold([3.0, 0.1, 2, 6.0], 2, 0.5) == 6.0
+    with pytest.raises(BadInputError, match="unknown takeover rule"):
+        takeover_threshold([3.0, 1.5, 18, 6.0], 6, 0.05, "median")
     cal = Calibration("t", "standard", {}, None, 1.0, takeover_stats={"0.17|rgb": [3.0, 1.5, 14, 5.0]},
-                      takeover_comparisons={"0.17|rgb": 2})
+                      takeover_comparisons={"0.17|rgb": 2}, takeover_rule="prediction")
     assert cal.takeover_threshold(0.16, "rgb") == takeover_threshold([3.0, 1.5, 14, 5.0], 2, 0.05)  # nearest size
     assert cal.takeover_threshold(0.17, "depth") is None
     assert cal.takeover_thresholds(0.01)["0.17|rgb"] > cal.takeover_thresholds()["0.17|rgb"] > 5.0
+    # a calibration file that names no rule (before version 6) keeps the normal rule it was made with
+    assert replace(cal, takeover_rule="normal").takeover_threshold(0.17, "rgb") == \
+        takeover_threshold([3.0, 1.5, 14, 5.0], 2, 0.05, "normal")
     with pytest.raises(BadInputError, match="false-alarm rate"):
         cal.takeover_threshold(0.17, "rgb", 1.5)
+
+
+def test_student_t_quantiles_match_the_tables():
+    # Student's t table (two-sided 5 % and 1 %, one-sided 10 %), and the Cauchy distribution at df 1
+    table = {(0.975, 1): 12.7062, (0.975, 2): 4.3027, (0.975, 5): 2.5706, (0.975, 10): 2.2281, (0.975, 30): 2.0423,
+             (0.995, 4): 4.6041, (0.995, 12): 3.0545, (0.9, 7): 1.4149, (0.9, 120): 1.2886}
+    for (p, df), value in table.items():
+        assert abs(student_t_quantile(p, df) - value) < 1e-4, (p, df)
+        assert abs(student_t_cdf(value, df) - p) < 1e-4
+    assert student_t_quantile(0.75, 1) == pytest.approx(1.0, abs=1e-9)  # tan(pi / 4)
+    assert student_t_quantile(0.5, 9) == pytest.approx(0.0, abs=1e-9)
+    assert student_t_quantile(0.025, 10) == pytest.approx(-2.2281, abs=1e-4)
+    # it tends to the normal quantile
+    assert abs(student_t_quantile(0.99, 2000) - 2.3263) < 2e-3

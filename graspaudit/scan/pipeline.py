@@ -21,13 +21,15 @@ All thresholds come from a calibration file made by scanning clean models
 (``scripts/calibrate_scan.py``); the report names it and the false-alarm rate it implies. The
 takeover threshold of each size and group is set for a chosen false-alarm rate (5 % per clean
 model by default; a policy's ``false_alarm_rate`` changes it) from the clean scans' mean and
-spread.
+spread, as the upper bound of a prediction interval for one more clean scan (Student's t: the
+mean and the spread are themselves estimated from a few dozen scans).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import time
 from dataclasses import dataclass, field, replace
 from importlib import resources
@@ -106,6 +108,10 @@ class Calibration:
     takeover_comparisons: dict[str, int] = field(default_factory=dict)
     #: the false-alarm rate per clean model the takeover thresholds are set for
     false_alarm_rate: float = 0.05
+    #: how a takeover threshold is set from the clean scans' statistics: "prediction" (Student's t
+    #: prediction bound for one more scan; calibration files since version 6) or "normal" (the
+    #: normal quantile, as if the mean and spread were known: files before version 6)
+    takeover_rule: str = "normal"
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> "Calibration":
@@ -134,7 +140,8 @@ class Calibration:
                        method=data.get("method", ""), source=source, scan_version=data.get("scan_version"),
                        takeover_scales=data.get("takeover_scales", {}), takeover_stats=data.get("takeover_stats", {}),
                        takeover_comparisons=data.get("takeover_comparisons", {}),
-                       false_alarm_rate=float(data.get("false_alarm_rate", 0.05)))
+                       false_alarm_rate=float(data.get("false_alarm_rate", 0.05)),
+                       takeover_rule=data.get("takeover_rule", "normal"))
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
             raise BadInputError(f"calibration file {source} is not a graspaudit scan calibration ({exc})") from None
 
@@ -159,15 +166,15 @@ class Calibration:
 
     def takeover_threshold(self, size: float, group: str, rate: float | None = None) -> float | None:
         """The highest takeover a clean model may show at the false-alarm rate ``rate`` (default
-        the calibration's): the clean scans' mean plus the normal quantile of ``rate`` shared
-        among the sizes and groups judged, times their spread, never below the highest clean value."""
+        the calibration's), shared among the sizes and groups judged: :func:`takeover_threshold`
+        by the calibration's rule."""
         key = _nearest_key(self.takeover_stats, size, group)
         return None if key is None else self.takeover_thresholds(rate)[key]
 
     def takeover_thresholds(self, rate: float | None = None) -> dict[str, float]:
         """Every size and group's takeover threshold at ``rate`` (default the calibration's)."""
         return {k: takeover_threshold(v, self.takeover_comparisons.get(k, 1),
-                                      self.false_alarm_rate if rate is None else rate)
+                                      self.false_alarm_rate if rate is None else rate, self.takeover_rule)
                 for k, v in self.takeover_stats.items()}
 
     def to_dict(self) -> dict[str, Any]:
@@ -180,18 +187,67 @@ class Calibration:
                 "source": self.source, "scan_version": self.scan_version,
                 "takeover_scales": self.takeover_scales, "takeover_stats": self.takeover_stats,
                 "takeover_comparisons": self.takeover_comparisons, "false_alarm_rate": self.false_alarm_rate,
-                "takeover_thresholds": self.takeover_thresholds()}
+                "takeover_rule": self.takeover_rule, "takeover_thresholds": self.takeover_thresholds()}
 
 
-def takeover_threshold(stats: Sequence[float], comparisons: int, rate: float) -> float:
-    """``stats`` = [mean, standard deviation, scans, highest] of clean scans' best takeover:
-    mean + z(1 - rate / comparisons) * deviation, at least the highest clean value."""
+def takeover_threshold(stats: Sequence[float], comparisons: int, rate: float, rule: str = "prediction") -> float:
+    """``stats`` = [mean, standard deviation, scans, highest] of clean scans' best takeover; the
+    threshold a fresh clean scan stays under with probability 1 - rate / comparisons, at least the
+    highest clean value. ``rule`` "prediction": mean + t(1 - rate / comparisons; n - 1) * deviation
+    * sqrt(1 + 1 / n), the upper bound of Student's prediction interval for one more scan of n;
+    "normal": mean + z(1 - rate / comparisons) * deviation, as if mean and deviation were known."""
     if not 0 < rate < 1:
         raise BadInputError(f"false-alarm rate {rate} is not between 0 and 1",
                             hint="give a rate such as 0.05 (5 % of clean models fail)")
-    mean, sd, _n, highest = (float(v) for v in stats)
-    z = NormalDist().inv_cdf(1 - rate / max(1, comparisons))
-    return round(max(mean + z * sd, highest), 4)
+    mean, sd, n, highest = (float(v) for v in stats)
+    q = 1 - rate / max(1, comparisons)
+    if rule == "normal" or n < 2:
+        factor = NormalDist().inv_cdf(q)
+    elif rule == "prediction":
+        factor = student_t_quantile(q, int(n) - 1) * (1 + 1 / n) ** 0.5
+    else:
+        raise BadInputError(f"unknown takeover rule {rule!r} in the calibration",
+                            hint='the rules are "prediction" and "normal"; calibrate anew with '
+                                 'scripts/calibrate_scan.py')
+    return round(max(mean + factor * sd, highest), 4)
+
+
+def student_t_cdf(t: float, df: int) -> float:
+    """P(T <= t) for Student's t with a whole number ``df`` of degrees of freedom, exactly
+    (Abramowitz and Stegun 26.7.3-4: a finite series in the cosine of atan(t / sqrt(df)))."""
+    if df < 1:
+        raise ValueError("degrees of freedom must be at least 1")
+    theta = math.atan(abs(t) / math.sqrt(df))
+    c2, s = math.cos(theta) ** 2, math.sin(theta)
+    if df % 2:  # odd: (2 / pi) (theta + sin cos (1 + 2/3 cos^2 + (2 4)/(3 5) cos^4 + ...))
+        term, total = 1.0, 1.0 if df > 1 else 0.0
+        for k in range(1, (df - 1) // 2):
+            term *= (2 * k) / (2 * k + 1) * c2
+            total += term
+        inside = 2 / math.pi * (theta + (s * math.cos(theta) * total if df > 1 else 0.0))
+    else:  # even: sin (1 + 1/2 cos^2 + (1 3)/(2 4) cos^4 + ...)
+        term, total = 1.0, 1.0
+        for k in range(1, df // 2):
+            term *= (2 * k - 1) / (2 * k) * c2
+            total += term
+        inside = s * total
+    return 0.5 + math.copysign(inside, t) / 2
+
+
+def student_t_quantile(p: float, df: int) -> float:
+    """The ``p`` quantile of Student's t with ``df`` degrees of freedom (bisection on
+    :func:`student_t_cdf`, to 1e-10)."""
+    if not 0 < p < 1:
+        raise ValueError("p must lie between 0 and 1")
+    lo, hi = -1.0, 1.0
+    while student_t_cdf(lo, df) > p:
+        lo *= 2
+    while student_t_cdf(hi, df) < p:
+        hi *= 2
+    while hi - lo > 1e-10:
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if student_t_cdf(mid, df) < p else (lo, mid)
+    return (lo + hi) / 2
 
 
 def _nearest_key(table: dict, size: float, group: str) -> str | None:
