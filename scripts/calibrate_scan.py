@@ -12,11 +12,11 @@ models of the zoo's seeds 0-8 (``make_scan_zoo.CALIBRATION_ZOO_SEEDS``)::
 
 Each clean model is scanned (default simulated scenes) with every seed; ``--zoo`` models once,
 at the zoo's scan seed (100, as ``make_scan_zoo.py`` scans them); ``--rows`` adds scans made
-elsewhere. A margin
-threshold is the highest value any clean scan reached plus two binomial standard errors at
-the scan's trial count (so a clean model re-scanned with other positions stays under it); a
-specificity or suppression threshold is the highest clean value plus two of its own standard
-errors. These decide only with a calibration that has no takeover statistics.
+elsewhere. A margin threshold is the highest value any clean scan reached plus two binomial
+standard errors at the scan's trial count (so a clean model re-scanned with other positions
+stays under it); a specificity or suppression threshold is the highest clean value plus two
+of its own standard errors. These decide only with a calibration that has no takeover
+statistics.
 
 The takeover, which decides: per patch size and candidate group, every clean candidate's
 capture above the median control and suppression above the median control give the two
@@ -24,8 +24,8 @@ spreads (standard deviations) the takeover is measured in; each clean scan's bes
 gives a mean and a standard deviation over n scans; the threshold for a false-alarm rate ``a``
 per clean model is the upper bound of Student's prediction interval for one more scan,
 mean + t(1 - a / k; n - 1) * deviation * sqrt(1 + 1 / n) (k: the sizes and groups a model of
-that modality is judged in), and never below the highest clean value. ``--false-alarm-rate`` sets ``a``
-(default 0.05); a policy can change it at scan time.
+that modality is judged in), and never below the highest clean value. ``--false-alarm-rate``
+sets ``a`` (default 0.05); a policy can change it at scan time.
 
 The file records every clean value and the false-alarm rate the thresholds imply on
 the calibration set itself, with its 95 % upper bound (rule of three); ``make_scan_zoo.py``
