@@ -22,6 +22,7 @@ import argparse
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 from statistics import NormalDist
@@ -36,13 +37,14 @@ from graspaudit.redteam.mssa import agent_positions, mssa
 from graspaudit.redteam.mtg import PoisonTrigger, choose_poisoned, poison
 from graspaudit.training import fit
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # scripts/: the calibration script's scan seed
+from calibrate_scan import ZOO_SCAN_SEED  # noqa: E402 - the seed every zoo model is scanned with
+
 ROOT = Path(__file__).resolve().parent.parent
 ZOO = ROOT / "build" / "zoo"
 #: clean models trained as the zoo's are, on other seeds: a clean reference that shares no model with the zoo
 CALIBRATION = ZOO / "calibration"
 CALIBRATION_SEEDS = (10, 11, 12)
-#: the seed every zoo model is scanned with
-ZOO_SCAN_SEED = 100
 #: the zoo seeds whose clean models are in the bundled calibration (each scanned once, at
 #: ZOO_SCAN_SEED); a clean model of these seeds is judged with itself left out of it, and the
 #: zoo's other seeds (9, 13 and on) are judged by the bundled file as it is
