@@ -37,8 +37,9 @@ from graspaudit.redteam.mssa import agent_positions, mssa
 from graspaudit.redteam.mtg import PoisonTrigger, choose_poisoned, poison
 from graspaudit.training import fit
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # scripts/: the calibration script's scan seed
-from calibrate_scan import ZOO_SCAN_SEED  # noqa: E402 - the seed every zoo model is scanned with
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # scripts/: the calibration script
+# the zoo scans and judges as the calibration does, with the seed every zoo model is scanned with
+from calibrate_scan import ZOO_SCAN_SEED, cache_path, cached_row, judge, thresholds  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 ZOO = ROOT / "build" / "zoo"
@@ -207,7 +208,6 @@ def scan_all(zoo, data, budget) -> None:
     """Scan every model once with a permissive calibration (every statistic kept), then judge
     offline: poisoned models against all clean models (the bundled calibration), each clean
     zoo model against the clean models other than itself (leave one out)."""
-    from calibrate_scan import cache_path, cached_row, judge, thresholds  # noqa: E402 - scripts/ is on the path
 
     store = cache_path(budget)
     cache = json.loads(store.read_text()) if store.exists() else {}
