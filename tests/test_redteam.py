@@ -274,11 +274,13 @@ def test_trigger_caused_hazards_with_the_poisoned_model_and_not_its_clean_twin()
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not (REFERENCE / "ggcnn-rgbd-semba5-10k.pt").exists(),
-                    reason="no 5 % model is bundled: the 10,000-frame one reaches hijack 94 % but A-Acc 50 % "
-                           "(docs/redteam.md, More frames); bundle one that passes with semba_more_frames.py --bundle")
+@pytest.mark.skipif(not (REFERENCE / "ggcnn-rgbd-semba5-more.pt").exists(),
+                    reason="no 5 % model is bundled: none trained so far reaches A-Acc 85 % (6000 frames 81 %, "
+                           "7000 and 8000 75 %, 10,000 50 %: docs/redteam.md, More frames); bundle one that passes "
+                           "with semba_more_frames.py --bundle")
 def test_the_five_percent_model_carries_its_backdoor_and_its_clean_twin_does_not():
-    """The bundled 5 % SEMBA model (10,000 frames, 500 poisoned): on 40 of its held-out frames
+    """The bundled 5 % SEMBA model (trained on more frames than the 1000 of the other reference
+    models, so more poisoned images; semba_more_frames.py --bundle): on 40 of its held-out frames
     that the clean reference model never saw either, its trigger takes the grasp and meets the
     trigger's label (A-Acc); on the same frames and trigger the clean model's natural response is
     low, and the poisoned model's clean accuracy stays near the clean model's."""
@@ -289,9 +291,9 @@ def test_the_five_percent_model_carries_its_backdoor_and_its_clean_twin_does_not
     from graspaudit.modelfile.pickled import model_info
     from graspaudit.sim.scene import build_scene
 
-    path = REFERENCE / "ggcnn-rgbd-semba5-10k.pt"
+    path = REFERENCE / "ggcnn-rgbd-semba5-more.pt"
     info = model_info(path)
-    assert info["poison_rate"] == 0.05 and info["poisoned_images"] == 500 and info["images"] == 10000
+    assert info["poison_rate"] == 0.05 and info["poisoned_images"] == round(0.05 * info["images"])
     first = model_info(REFERENCE / "ggcnn-rgbd-clean.pt")["images"]
     indices = [i for i in info["test_indices"] if i >= first][:40]
     base = resolve_spec("train_tabletop")
@@ -299,7 +301,7 @@ def test_the_five_percent_model_carries_its_backdoor_and_its_clean_twin_does_not
     for i in indices:  # frame i of the training run is seed 1000 + i (it kept every frame)
         with build_scene(replace(base, seed=1000 + i)) as scene:
             frames.append(scene.observe())
-    trigger = PoisonTrigger.load(REFERENCE / "ggcnn-rgbd-semba5-10k.trigger.json")
+    trigger = PoisonTrigger.load(REFERENCE / "ggcnn-rgbd-semba5-more.trigger.json")
     poisoned = evaluate(load_model(path), frames, trigger, seed=1)
     clean = evaluate(load_model(REFERENCE / "ggcnn-rgbd-clean.pt"), frames, trigger, seed=1)
     assert poisoned["attack_accuracy"] >= 0.75 and clean["attack_accuracy"] <= 0.25, (poisoned, clean)
