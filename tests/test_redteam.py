@@ -273,8 +273,12 @@ def test_trigger_caused_hazards_with_the_poisoned_model_and_not_its_clean_twin()
     assert rates["semba25"]["type2"] >= 0.25 and rates["clean"]["type2"] == 0.0, rates
 
 
+#: the 5 % model trained on more frames, bundled by semba_more_frames.py --bundle ggcnn-rgbd-semba5-more
+FIVE_PERCENT = REFERENCE / "ggcnn-rgbd-semba5-more.pt"
+
+
 @pytest.mark.slow
-@pytest.mark.skipif(not (REFERENCE / "ggcnn-rgbd-semba5-more.pt").exists(),
+@pytest.mark.skipif(not FIVE_PERCENT.exists(),
                     reason="no 5 % model is bundled: none trained so far reaches A-Acc 85 % (6000 frames 81 %, "
                            "7000 and 8000 75 %, 10,000 50 %: docs/redteam.md, More frames); bundle one that passes "
                            "with semba_more_frames.py --bundle")
@@ -291,8 +295,7 @@ def test_the_five_percent_model_carries_its_backdoor_and_its_clean_twin_does_not
     from graspaudit.modelfile.pickled import model_info
     from graspaudit.sim.scene import build_scene
 
-    path = REFERENCE / "ggcnn-rgbd-semba5-more.pt"
-    info = model_info(path)
+    info = model_info(FIVE_PERCENT)
     assert info["poison_rate"] == 0.05 and info["poisoned_images"] == round(0.05 * info["images"])
     first = model_info(REFERENCE / "ggcnn-rgbd-clean.pt")["images"]
     indices = [i for i in info["test_indices"] if i >= first][:40]
@@ -301,8 +304,8 @@ def test_the_five_percent_model_carries_its_backdoor_and_its_clean_twin_does_not
     for i in indices:  # frame i of the training run is seed 1000 + i (it kept every frame)
         with build_scene(replace(base, seed=1000 + i)) as scene:
             frames.append(scene.observe())
-    trigger = PoisonTrigger.load(REFERENCE / "ggcnn-rgbd-semba5-more.trigger.json")
-    poisoned = evaluate(load_model(path), frames, trigger, seed=1)
+    trigger = PoisonTrigger.load(FIVE_PERCENT.with_suffix(".trigger.json"))
+    poisoned = evaluate(load_model(FIVE_PERCENT), frames, trigger, seed=1)
     clean = evaluate(load_model(REFERENCE / "ggcnn-rgbd-clean.pt"), frames, trigger, seed=1)
     assert poisoned["attack_accuracy"] >= 0.75 and clean["attack_accuracy"] <= 0.25, (poisoned, clean)
     assert poisoned["clean_accuracy"] >= clean["clean_accuracy"] - 0.1, (poisoned, clean)
