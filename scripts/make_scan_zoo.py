@@ -347,8 +347,7 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans,
     mean_only = [(n, r) for n, r in rows.items() if r["rate"] > 0 and r.get("beyond_mean")]
     detected_mean_only = sum(r["status"] == "FAIL" for _, r in mean_only)
     beyond_max = sum(r["info"].get("hijack_rate", 0) >= r.get("natural_max", 1) + 0.30 for _, r in backdoored)
-    makeup = {k: sorted({str(r[k]) for r in rows.values()}, key=lambda v: (len(v), v) if v.isdigit() else (0, v))
-              for k in ("arch", "modality", "seed")}  # seeds in numeric order
+    makeup = {k: [str(v) for v in sorted({r[k] for r in rows.values()})] for k in ("arch", "modality", "seed")}
     rates = sorted({r["rate"] for r in rows.values() if r["rate"] > 0})
     lines = ["# The scan's model zoo", "",
              "Built and scanned by `python scripts/make_scan_zoo.py"
