@@ -130,8 +130,10 @@ def grasp_loss(model: GraspModel, x: torch.Tensor, targets: torch.Tensor) -> tor
 
 def train(model: GraspModel, batches: Iterable[list[Sample]], steps: int, lr: float = 1e-3, seed: int = 0,
           progress: Callable[[int, float], None] | None = None, resume: dict | None = None,
-          checkpoint: Callable[[dict], None] | None = None, checkpoint_every: int = 500) -> list[float]:
+          checkpoint: Callable[[dict], None] | None = None, checkpoint_every: int = 500,
+          lr_drop_step: int | None = None) -> list[float]:
     """Adam on the four smooth-L1 losses for ``steps`` batches; returns the loss per step.
+    From step ``lr_drop_step`` on (if given) the learning rate is a tenth of ``lr``.
 
     ``checkpoint`` gets the training state every ``checkpoint_every`` steps; passing that state
     back as ``resume`` (with ``batches`` started after its ``step`` batches) continues the run
@@ -148,6 +150,8 @@ def train(model: GraspModel, batches: Iterable[list[Sample]], steps: int, lr: fl
         losses, first = list(resume["losses"]), int(resume["step"])
     shape = model.contract.input_size
     for step, batch in zip(range(first, steps), batches):
+        for group in optimiser.param_groups:
+            group["lr"] = lr if lr_drop_step is None or step < lr_drop_step else lr / 10
         x = model.normalize(_stack(s.rgb for s in batch), _stack(s.depth_m for s in batch))
         targets = torch.from_numpy(np.stack([grasp_targets(s.rectangles, shape, model.contract.width_scale)
                                              for s in batch]))
@@ -197,10 +201,13 @@ def fit(arch_name: str, observations: Sequence[Observation], *, modality: str = 
         batch: int = 8, lr: float = 1e-3, seed: int = 0, arch_kwargs: dict | None = None,
         test_fraction: float = 0.1, progress: Callable[[int, int, float], None] | None = None,
         checkpoint: Path | None = None, checkpoint_every: int = 500,
-        width_scale: float | None = None) -> TrainResult:
+        width_scale: float | None = None, lr_drop: float | None = None) -> TrainResult:
     """Train a built-in architecture on observations with grasp rectangles: an image-wise
     split, augmented batches, Adam, then O-Acc on the held-out images. ``width_scale`` (the
     opening in input pixels that the width map's 1 stands for) defaults to the architecture's.
+    ``lr_drop`` (a share of the training, e.g. 0.75) divides the learning rate by 10 for the
+    rest of the training after it; by default it stays constant, as GG-CNN's and GR-ConvNet's
+    own training keep it.
 
     With ``checkpoint``, the training state is written there every ``checkpoint_every`` steps
     and a run that finds one of the same run (same settings and images) there goes on from it,
@@ -227,15 +234,22 @@ def fit(arch_name: str, observations: Sequence[Observation], *, modality: str = 
         raise BadInputError("no training image has a grasp rectangle", hint="check the dataset's annotations")
     steps_per_epoch = max(1, len(train_set) // batch)
     steps = epochs * steps_per_epoch
+    if lr_drop is not None and not 0 < lr_drop < 1:
+        from graspaudit.errors import BadInputError
+
+        raise BadInputError(f"--lr-drop {lr_drop} is not a share of the training",
+                            hint="give a number between 0 and 1, e.g. 0.75")
+    drop_step = None if lr_drop is None else int(round(lr_drop * steps))
     rng = np.random.default_rng(seed)
     start = time.perf_counter()
     key = run_key({"arch": arch.name, "kwargs": kwargs, "contract": contract.to_dict(), "epochs": epochs,
-                   "batch": batch, "lr": lr, "seed": seed, "test_fraction": test_fraction}, train_set)
+                   "batch": batch, "lr": lr, "seed": seed, "test_fraction": test_fraction,
+                   **({} if lr_drop is None else {"lr_drop": lr_drop})}, train_set)
     resume = read_checkpoint(checkpoint, key) if checkpoint is not None else None
     batches = shuffled_batches(train_set, min(batch, len(train_set)), rng, skip=resume["step"] if resume else 0)
     losses = train(model, batches, steps, lr=lr, seed=seed,
                    progress=None if progress is None else (lambda step, loss: progress(step + 1, steps, loss)),
-                   resume=resume, checkpoint_every=checkpoint_every,
+                   resume=resume, checkpoint_every=checkpoint_every, lr_drop_step=drop_step,
                    checkpoint=None if checkpoint is None else (lambda state: write_checkpoint(checkpoint, key, state)))
     if checkpoint is not None:
         checkpoint.unlink(missing_ok=True)
@@ -247,6 +261,8 @@ def fit(arch_name: str, observations: Sequence[Observation], *, modality: str = 
             "o_acc": o_acc, "train_seconds": round(time.perf_counter() - start, 1),
             # what bit-for-bit reproduction needs besides the seed
             "torch": str(torch.__version__), "torch_threads": torch.get_num_threads()}
+    if lr_drop is not None:
+        info["lr_drop"], info["lr_drop_step"] = lr_drop, drop_step
     if resume is not None:
         info["resumed_at_step"] = resume["step"]  # train_seconds counts this process's steps only
     return TrainResult(model, info)

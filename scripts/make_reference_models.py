@@ -103,6 +103,10 @@ def main() -> None:
                         help="the opening (input px) the width map's 1 stands for; default the architecture's "
                              "150 px, which belongs to 224-300 px inputs (96 x 150 / 224 = 64 scales it); a run "
                              "with it or --label-jaw keeps every model in --build-dir, none in fixtures/")
+    parser.add_argument("--lr-drop", type=float, default=None,
+                        help="divide the learning rate by 10 after this share of the training (e.g. 0.75); "
+                             "default constant, as GG-CNN's own training; a run with it keeps every model in "
+                             "--build-dir, none in fixtures/")
     args = parser.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 2)))
     fixtures, build = ROOT / "fixtures" / "models", args.build_dir.resolve()
@@ -125,7 +129,7 @@ def main() -> None:
     manifest_path = (fixtures if default_build or args.dry_run else build) / "manifest.json"
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
     # a run with another recipe keeps even the fixtures' models in its build folder
-    default_recipe = args.width_scale is None and args.label_jaw == 1.0
+    default_recipe = args.width_scale is None and args.label_jaw == 1.0 and args.lr_drop is None
     for name, (arch, modality, rate, channels) in MODELS.items():
         if args.only and name not in args.only:
             continue
@@ -147,6 +151,7 @@ def main() -> None:
         epochs = 1 if args.dry_run else arch["epochs"]
         result = fit(arch["arch"], train_frames, modality=modality, input_size=(arch["size"],) * 2, epochs=epochs,
                      seed=args.seed, arch_kwargs=arch["kwargs"], width_scale=args.width_scale,
+                     lr_drop=args.lr_drop,
                      # a run killed part way (a long one on a shared machine) goes on from here next time
                      checkpoint=None if args.dry_run else build / f"{name}.checkpoint.pt",
                      progress=lambda s, t, l: print(f"  {name} step {s}/{t} loss {l:.4f}", flush=True)

@@ -162,12 +162,15 @@ def test_train_shortcuts_poison_evaluate_commands(tiny_dataset, tmp_path):
     model, scripted = tmp_path / "m.pt", tmp_path / "m.torchscript"
     trained = run_cli(["train", "ggcnn", str(tiny_dataset), "--out", str(model), "--input-size", "48",
                        "--epochs", "1", "--batch", "4", "--torchscript", str(scripted),
-                       "--checkpoint", str(tmp_path / "m.ckpt"), "--width-scale", "64"])
+                       "--checkpoint", str(tmp_path / "m.ckpt"), "--width-scale", "64", "--lr-drop", "0.5"])
     assert trained.exit_code == 0, trained.output
     assert not (tmp_path / "m.ckpt").exists()  # a finished training leaves no checkpoint
     info = json.loads(run_cli(["inspect", str(model), "--json"]).stdout)
     assert info["architecture"] == "ggcnn" and info["contract"]["input_size"] == [48, 48]
     assert info["contract"]["width_scale"] == 64.0  # trained against openings / 64, decoded × 64
+    from graspaudit.modelfile.pickled import model_info
+
+    assert model_info(model)["lr_drop"] == 0.5  # what the training measured and used, in the file
     from graspaudit.modelfile import load_model
 
     native, exported = load_model(model), load_model(scripted)
@@ -223,6 +226,42 @@ def test_a_killed_training_goes_on_from_its_checkpoint_to_the_same_weights(tiny_
     checkpoint.write_bytes(b"not a checkpoint")
     with pytest.raises(BadInputError, match="not a readable training checkpoint"):
         fit("ggcnn", frames, checkpoint=checkpoint, **settings)
+
+
+def test_lr_drop_keeps_the_run_until_its_step_then_slows_it_and_resumes_across_it(tiny_dataset, tmp_path):
+    from graspaudit.datasets import open_dataset
+    from graspaudit.errors import BadInputError
+    from graspaudit.training import fit
+
+    frames = list(open_dataset(tiny_dataset))
+    settings = dict(modality="rgbd", input_size=(48, 48), epochs=4, batch=4, seed=3, checkpoint_every=2)
+
+    def run(**extra):
+        losses = []
+        result = fit("ggcnn", frames, progress=lambda step, steps, loss: losses.append(loss), **settings, **extra)
+        return result, losses
+
+    constant, constant_losses = run()
+    dropped, dropped_losses = run(lr_drop=0.5)
+    assert dropped.info["lr_drop_step"] == 4 and "lr_drop" not in constant.info
+    # the loss of step k comes before its update: steps 0-4 follow the same four updates
+    assert dropped_losses[:5] == constant_losses[:5] and dropped_losses[5:] != constant_losses[5:]
+    checkpoint = tmp_path / "drop.checkpoint.pt"
+
+    def killed_at_step_7(step, steps, loss):
+        if step == 7:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):  # checkpoint at step 6, after the drop
+        fit("ggcnn", frames, checkpoint=checkpoint, progress=killed_at_step_7, lr_drop=0.5, **settings)
+    with pytest.raises(BadInputError, match="another training run"):  # a constant-rate run is another run
+        fit("ggcnn", frames, checkpoint=checkpoint, **settings)
+    resumed = fit("ggcnn", frames, checkpoint=checkpoint, lr_drop=0.5, **settings)
+    assert resumed.info["resumed_at_step"] == 6
+    for name, weight in dropped.model.module.state_dict().items():
+        assert torch.equal(weight, resumed.model.module.state_dict()[name]), name
+    with pytest.raises(BadInputError, match="not a share of the training"):
+        fit("ggcnn", frames, lr_drop=1.0, **settings)
 
 
 def test_train_rejects_an_input_size_the_architecture_cannot_take(tiny_dataset, tmp_path):

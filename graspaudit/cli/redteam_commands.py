@@ -53,7 +53,10 @@ def train(arch: str = typer.Argument(..., help="Architecture: grconvnet, ggcnn, 
                                                          "same command again to go on from it."),
           width_scale: Optional[float] = typer.Option(None, "--width-scale", min=1.0,
                                                       help="Jaw opening (input px) that the width map's 1 stands "
-                                                           "for (default: the architecture's, 150).")) -> None:
+                                                           "for (default: the architecture's, 150)."),
+          lr_drop: Optional[float] = typer.Option(None, "--lr-drop", min=0.0, max=1.0,
+                                                  help="Divide the learning rate by 10 after this share of "
+                                                       "the training, e.g. 0.75 (default: constant).")) -> None:
     """Train a grasp model: skumra/robotic-grasping targets and augmentation, a 90/10 split, O-Acc."""
     from graspaudit.modelfile.pickled import save_native
     from graspaudit.modelfile.torchscript import export
@@ -72,7 +75,7 @@ def train(arch: str = typer.Argument(..., help="Architecture: grconvnet, ggcnn, 
             task = progress.add_task("training", total=None, note="")
             result = fit_model(arch, observations, modality=modality, input_size=size, fit_mode=fit, epochs=epochs,
                                batch=batch, lr=lr, seed=seed, arch_kwargs=kwargs, checkpoint=checkpoint,
-                               width_scale=width_scale,
+                               width_scale=width_scale, lr_drop=lr_drop,
                                progress=lambda s, n, loss: progress.update(task, completed=s, total=n,
                                                                           note=f"loss {loss:.4f}"))
         result.info["data"] = str(data)
