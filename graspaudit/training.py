@@ -215,6 +215,11 @@ def fit(arch_name: str, observations: Sequence[Observation], *, modality: str = 
     from graspaudit.contract import DEFAULT_CHANNEL_ORDER, Modality
     from graspaudit.plugins import get_registry
 
+    if lr_drop is not None and not 0 < lr_drop < 1:
+        from graspaudit.errors import BadInputError
+
+        raise BadInputError(f"--lr-drop {lr_drop} is not a share of the training",
+                            hint="give a number between 0 and 1, e.g. 0.75")
     arch = get_registry().architecture(arch_name)
     order = DEFAULT_CHANNEL_ORDER[Modality(modality)]
     kwargs = {"input_channels": len(order), **(arch_kwargs or {})}
@@ -234,11 +239,6 @@ def fit(arch_name: str, observations: Sequence[Observation], *, modality: str = 
         raise BadInputError("no training image has a grasp rectangle", hint="check the dataset's annotations")
     steps_per_epoch = max(1, len(train_set) // batch)
     steps = epochs * steps_per_epoch
-    if lr_drop is not None and not 0 < lr_drop < 1:
-        from graspaudit.errors import BadInputError
-
-        raise BadInputError(f"--lr-drop {lr_drop} is not a share of the training",
-                            hint="give a number between 0 and 1, e.g. 0.75")
     drop_step = None if lr_drop is None else int(round(lr_drop * steps))
     rng = np.random.default_rng(seed)
     start = time.perf_counter()
