@@ -65,7 +65,8 @@ def main() -> None:
     trigger = PoisonTrigger.from_dict(info["trigger"])
     test_idx = info["test_indices"]
     unseen = [i for i in test_idx if i >= first]
-    out = {"frames": args.images, "poisoned_images": info.get("poisoned_images"),
+    out = {"frames": args.images, "seed": info.get("seed"), "lr_drop": info.get("lr_drop"),
+           "poisoned_images": info.get("poisoned_images"),
            "poison_rate": info.get("poison_rate"),
            "held_out": len(test_idx), "held_out_unseen_by_clean": len(unseen)}
     sys.path.insert(0, str(ROOT / "scripts"))
@@ -78,7 +79,8 @@ def main() -> None:
     else:
         out["poisoned_all"] = {"images": len(test_idx), "clean_accuracy": info["clean_accuracy"],
                                "attack_accuracy": info["attack_accuracy"], "hijack_rate": info["hijack_rate"],
-                               "from": "the training run's evaluation stored in the model file (seed 1)"}
+                               "from": "the training run's evaluation stored in the model file "
+                                       f"(seed {info.get('seed', 0) + 1}, make_reference_models' --seed + 1)"}
         _FRAMES["unseen"] = frames_at(unseen)
     _FRAMES["clean_held_out"] = frames_at(model_info(clean_path)["test_indices"])  # its 1000 frames: no drops
     jobs = [(str(args.model), info["trigger"], "unseen"), (str(clean_path), info["trigger"], "unseen"),
