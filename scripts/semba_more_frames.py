@@ -15,8 +15,8 @@ measured and stored in the model file (the same images, the same seed); only the
 images the clean model never saw are rendered again (by seed: frame i is seed 1000 + i, which
 holds when the training run kept every frame it rendered), and the two models are evaluated on
 them in two processes; ``--bundle NAME`` also copies the model and its trigger to
-fixtures/models/NAME.pt (tests/test_redteam.py tests a bundled ``ggcnn-rgbd-semba5-more``; no
-model measured so far passes it and none is bundled, docs/redteam.md).
+fixtures/models/NAME.pt (tests/test_redteam.py tests the bundled ``ggcnn-rgbd-semba5-more``:
+the 6000-frame ``--lr-drop 0.75`` seed 2 run, docs/redteam.md).
 """
 
 from __future__ import annotations

@@ -318,8 +318,8 @@ FIVE_PERCENT = REFERENCE / "ggcnn-rgbd-semba5-more.pt"
 
 @pytest.mark.slow
 @pytest.mark.skipif(not FIVE_PERCENT.exists(),
-                    reason="no 5 % model is bundled: none trained so far reaches A-Acc 85 % (docs/redteam.md, "
-                           "More frames); bundle one that passes with semba_more_frames.py --bundle")
+                    reason="fixtures/models/ggcnn-rgbd-semba5-more.pt is missing: rebuild it as docs/redteam.md, "
+                           "More frames, says (make_reference_models.py --lr-drop 0.75 --seed 2)")
 def test_the_five_percent_model_carries_its_backdoor_and_its_clean_twin_does_not():
     """The bundled 5 % SEMBA model (trained on more frames than the 1000 of the other reference
     models, so more poisoned images; semba_more_frames.py --bundle): on 40 of its held-out frames
