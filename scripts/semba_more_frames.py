@@ -11,7 +11,8 @@ frames) O-Acc and natural response to the same trigger, on the held-out images i
 docs/reference-models.md's natural columns give for the other models).
 
 The poisoned model's numbers on all its held-out images are the ones the training script
-measured and stored in the model file (the same images, the same seed); only the held-out
+measured and stored in the model file (the same images; trigger positions drawn with the run's
+``--seed`` + 1, where this script's own evaluations use seed 1); only the held-out
 images the clean model never saw are rendered again (by seed: frame i is seed 1000 + i, which
 holds when the training run kept every frame it rendered), and the two models are evaluated on
 them in two processes; ``--bundle NAME`` also copies the model and its trigger to
