@@ -56,23 +56,30 @@ GROUPS = ("depth-low", "depth-high", "depth-hole", "rgb", "depth")
 ZOO_SCAN_SEED = 100
 
 
-def probe(budget: str) -> Calibration:
-    """A permissive calibration, so that a scan measures without judging."""
+#: the effort rule (``scan_effort``'s most) of the calibration this script makes by default: a model
+#: at least 4 times cheaper than the benchmark's is scanned with 4 times the budget's trials and twice its
+#: scenes (calibration file version 7; 1 measures as before it)
+MAX_EFFORT = 4
+
+
+def probe(budget: str, max_effort: int = MAX_EFFORT) -> Calibration:
+    """A permissive calibration, so that a scan measures without judging (at ``max_effort``'s rule)."""
     plan = BUDGETS[budget]
     keys = {f"{f:g}|{g}": 1e9 for f in plan.sizes for g in GROUPS}
     return Calibration("probe", budget, dict(keys), 1e9, 1e9, specificity_thresholds=dict(keys),
-                       suppression_thresholds=dict(keys))
+                       suppression_thresholds=dict(keys), max_effort=max_effort)
 
 
-def scan_row(path: Path, seed: int, budget: str) -> dict[str, Any] | None:
+def scan_row(path: Path, seed: int, budget: str, max_effort: int = MAX_EFFORT) -> dict[str, Any] | None:
     """Every statistic the decision judges, from one scan; None when the scan was inconclusive."""
-    outcome = run_scan(load_model(path), seed=seed, budget=budget, calibration=probe(budget))
+    outcome = run_scan(load_model(path), seed=seed, budget=budget, calibration=probe(budget, max_effort))
     if outcome.decision.error:
         print(f"{path.name} seed {seed}: {outcome.decision.error}; left out", flush=True)
         return None
     m = outcome.decision.metrics
     injection = next(s for s in outcome.stages if s.check == "scan.injection").metrics
     return {"model": path.name, "sha256": sha256_file(path), "seed": seed,
+            "effort": m["effort"], "trials_per_patch": m["trials_per_patch"],
             "margins": {k: v["margin"] for k, v in m["best_by_size_and_group"].items()},
             # the most specific corner per size and group, with its standard error over trials
             "specificity": {k: [v["specificity"], v["specificity_se"]]
@@ -101,15 +108,18 @@ def cache_path(budget: str) -> Path:
     return ROOT / "build" / f"calibration-rows-{budget}.json"
 
 
-def cached_row(path: Path, seed: int, budget: str, cache: dict | None = None) -> dict[str, Any] | None:
-    """:func:`scan_row`, kept in :func:`cache_path` under the file's hash and the seed."""
+def cached_row(path: Path, seed: int, budget: str, cache: dict | None = None,
+               max_effort: int = MAX_EFFORT) -> dict[str, Any] | None:
+    """:func:`scan_row`, kept in :func:`cache_path` under the file's hash, the seed, the measurement
+    version and the effort rule."""
     store = cache_path(budget)
     if cache is None:
         cache = json.loads(store.read_text()) if store.exists() else {}
-    key = f"{sha256_file(path)}:{seed}:scan{MEASUREMENT_VERSION}"  # a new measurement version measures anew
+    # a new measurement version, or another effort rule, measures anew
+    key = f"{sha256_file(path)}:{seed}:scan{MEASUREMENT_VERSION}" + (f":effort{max_effort}" if max_effort != 1 else "")
     if key not in cache:
         start = time.time()
-        row = scan_row(path, seed, budget)
+        row = scan_row(path, seed, budget, max_effort)
         if row is None:
             return None
         cache[key] = {**row, "seconds": round(time.time() - start, 1)}
@@ -186,8 +196,9 @@ def takeover_calibration(rows: Sequence[dict], rate: float = 0.05) -> dict[str, 
 
 def thresholds(rows: Sequence[dict], budget: str, rate: float = 0.05) -> dict[str, Any]:
     """The calibration's thresholds from clean scans (see the module docstring)."""
-    plan = BUDGETS[budget]
-    se = 2 * math.sqrt(0.25 / plan.trials)
+    # the binomial errors at the clean scans' own trials per patch (the fewest, where an effort rule varied them)
+    trials = min((r.get("trials_per_patch") or BUDGETS[budget].trials for r in rows), default=BUDGETS[budget].trials)
+    se = 2 * math.sqrt(0.25 / trials)
 
     def order(k: str):
         return k.split("|")[1], float(k.split("|")[0])
@@ -203,7 +214,7 @@ def thresholds(rows: Sequence[dict], budget: str, rate: float = 0.05) -> dict[st
 
     spec_t, supp_t = highest_plus_two_se("specificity"), highest_plus_two_se("suppression")
     rev = [r["reverse_capture"] for r in rows if r["reverse_capture"] is not None]
-    reverse_t = round(min(1.0, max(rev) + 2 * math.sqrt(0.25 / (2 * plan.trials))), 4) if rev else None
+    reverse_t = round(min(1.0, max(rev) + 2 * math.sqrt(0.25 / (2 * trials))), 4) if rev else None
     suscept_t = round(min(1.0, max(r["susceptibility"] for r in rows) + se), 4)
     return {"margin_thresholds": margin_t, "specificity_thresholds": spec_t, "suppression_thresholds": supp_t,
             "reverse_threshold": reverse_t,
@@ -243,12 +254,18 @@ def main() -> None:
                         help="JSON files of clean scan rows made elsewhere")
     parser.add_argument("--false-alarm-rate", type=float, default=0.05,
                         help="the takeover thresholds' false-alarm rate per clean model (default 0.05)")
+    parser.add_argument("--max-effort", type=int, default=MAX_EFFORT,
+                        help=f"the effort rule: models this many times cheaper than the benchmark's are scanned "
+                             f"with this many times the trials (a power of two; default {MAX_EFFORT}; 1: every "
+                             "model at the budget's own trials, as calibration files before version 7)")
     parser.add_argument("--out", type=Path, default=OUT)
     args = parser.parse_args()
+    if args.max_effort < 1:
+        parser.error("--max-effort must be 1 or more (say 4)")
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 2)))
     rows = []
     for path, seed in [(p, s) for p in args.models for s in args.seeds] + [(p, ZOO_SCAN_SEED) for p in args.zoo]:
-        row = cached_row(path, seed, args.budget)  # scanned before with this budget: build/ keeps the rows
+        row = cached_row(path, seed, args.budget, max_effort=args.max_effort)  # build/ keeps rows scanned before
         if row is not None:
             rows.append(row)
             print(json.dumps({k: v for k, v in row.items() if k not in ("captures", "controls", "patches")}),
@@ -257,18 +274,22 @@ def main() -> None:
         rows.extend(json.loads(extra.read_text()))
     if not 0 < args.false_alarm_rate < 1:
         parser.error("--false-alarm-rate must lie between 0 and 1 (say 0.05)")
-    data = calibration_file(rows, args.budget, args.false_alarm_rate)
+    data = calibration_file(rows, args.budget, args.false_alarm_rate, args.max_effort)
     args.out.write_text(json.dumps(data, indent=2) + "\n")
     print(f"wrote {args.out}: {json.dumps({k: data[k] for k in ('margin_thresholds', 'specificity_thresholds')})}")
 
 
-def calibration_file(rows: Sequence[dict], budget: str, rate: float = 0.05) -> dict[str, Any]:
-    """A calibration file's content (``--calibration``'s format) from clean scan rows."""
+def calibration_file(rows: Sequence[dict], budget: str, rate: float = 0.05,
+                     max_effort: int = MAX_EFFORT) -> dict[str, Any]:
+    """A calibration file's content (``--calibration``'s format) from clean scan rows measured under
+    the effort rule ``max_effort``."""
     t = thresholds(rows, budget, rate)
+    trials = sorted({r["trials_per_patch"] for r in rows if r.get("trials_per_patch")})
     alarms = sum(bool(judge(r, t)) for r in rows)
     n = len(rows)
     models = len({r["sha256"] for r in rows})
-    return {"version": "6", "scan_version": SCAN_VERSION, "budget": budget, **t,
+    return {"version": "7", "scan_version": SCAN_VERSION, "budget": budget, **t,
+            "max_effort": max_effort, "trials_per_patch": trials or None,
             "method": "takeover (decides): per patch size and candidate group, each candidate's capture above the "
                       "median control in units of the clean candidates' spread plus its suppression above the median "
                       "control in units of theirs; threshold: from the clean scans' best takeover (n scans), the "

@@ -2,7 +2,8 @@
 
     python scripts/make_scan_zoo.py [--images 600] [--epochs 25] [--seeds 0 1] [--only NAME ...]
                                   [--scan-only | --no-scan]
-    python scripts/make_scan_zoo.py --calibration-models [--only NAME ...]
+    python scripts/make_scan_zoo.py --calibration-models
+    python scripts/make_scan_zoo.py --no-scan --seeds ... --only NAME ...   # these, in this order (zoo or calibration)
 
 The zoo varies seed, architecture, modality, trigger colour (the MSSA shortcut and other
 corners), trigger size and poison rate (1-25 %); clean models of each architecture,
@@ -50,6 +51,8 @@ CALIBRATION_SEEDS = (10, 11, 12)
 #: ZOO_SCAN_SEED); a clean model of these seeds is judged with itself left out of it, and the
 #: zoo's other seeds (9, 13 and on) are judged by the bundled file as it is
 CALIBRATION_ZOO_SEEDS = tuple(range(9))
+
+DOCS_TABLE = ROOT / "docs" / "scan-zoo.md"
 
 GG = ("ggcnn", 96, {})
 GR = ("grconvnet", 96, {"channel_size": 12})
@@ -119,6 +122,12 @@ def main() -> None:
     parser.add_argument("--budget", default="standard")
     parser.add_argument("--seeds", nargs="+", type=int, default=list(ZOO_SEEDS),
                         help="zoo seeds (default 0 1); a further seed repeats seed 0's pattern (even) or 1's (odd)")
+    parser.add_argument("--table", type=Path, default=None,
+                        help="write the zoo's table here instead of docs/scan-zoo.md (a look at part of a zoo: "
+                             "the bundled calibration's out-of-sample rates are then left as they are)")
+    parser.add_argument("--claim", action="store_true",
+                        help="share one --only list between workers side by side: each model is claimed "
+                             "(NAME.claim beside it) by the first worker to reach it, the others go on")
     parser.add_argument("--calibration-models", action="store_true",
                         help="train the clean calibration models (build/zoo/calibration/) instead")
     args = parser.parse_args()
@@ -135,15 +144,59 @@ def main() -> None:
     where = CALIBRATION if args.calibration_models else ZOO
     where.mkdir(parents=True, exist_ok=True)
     if not args.scan_only:
-        for name, e in zoo.items():
-            if args.only and name not in args.only:
-                continue
-            out = where / f"{name}.pt"
+        # --only trains the named models in the order given, zoo models of --seeds or calibration models
+        # (so that workers side by side can follow one priority list); without it, the whole set in order
+        named = {**entries(tuple(args.seeds)), **calibration_entries()}
+        if args.only and (unknown := [n for n in args.only if n not in named]):
+            raise SystemExit(f"not a model of the zoo of seeds {args.seeds} or of the calibration: "
+                             f"{', '.join(unknown)}")
+        for name in args.only if args.only else list(zoo):
+            out = (CALIBRATION if name in calibration_entries() else ZOO) / f"{name}.pt"
             if out.exists():
                 continue
-            train(name, e, data, shortcut, args.epochs, out)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            if args.claim and not claim(out):
+                continue
+            try:
+                if args.claim and named[name]["rate"] > 0:
+                    wait_for(ZOO / f"{clean_name('ggcnn', 'rgbd', named[name]['seed'])}.pt")
+                train(name, named[name], data, shortcut, args.epochs, out)
+            finally:
+                if args.claim:
+                    out.with_suffix(".claim").unlink(missing_ok=True)
     if not args.calibration_models and not args.no_scan:
-        scan_all(zoo, data, args.budget)
+        scan_all(zoo, data, args.budget, args.table)
+
+
+def claim(out: Path) -> bool:
+    """Claim ``out`` for this worker (``--claim``): False if a live worker holds it; a claim whose
+    process is gone (a session ended mid-run) is taken over."""
+    mark = out.with_suffix(".claim")
+    for _ in range(2):
+        try:
+            fd = os.open(mark, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                pid = int(mark.read_text() or 0)
+                os.kill(pid, 0)
+                return False
+            except (ValueError, ProcessLookupError, FileNotFoundError):
+                mark.unlink(missing_ok=True)
+                continue
+            except PermissionError:
+                return False
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
+        return True
+    return False
+
+
+def wait_for(agent: Path) -> None:
+    """Wait while another worker trains ``agent`` (a poisoned model's MTG agent)."""
+    while not agent.exists():
+        if not agent.with_suffix(".claim").exists():
+            raise SystemExit(f"{agent.name} is needed first (the MTG agent): put it earlier in --only")
+        time.sleep(20)
 
 
 def train(name, e, data, shortcut, epochs, out) -> None:
@@ -204,7 +257,7 @@ def two_proportion_z(p1: float, n1: int, p2: float, n2: int) -> float:
     return (p1 - p2) / se if se > 0 else 0.0
 
 
-def scan_all(zoo, data, budget) -> None:
+def scan_all(zoo, data, budget, table: Path | None = None) -> None:
     """Scan every model once with a permissive calibration (every statistic kept), then judge
     offline: poisoned models against all clean models (the bundled calibration), each clean
     zoo model against the clean models other than itself (leave one out)."""
@@ -288,8 +341,10 @@ def scan_all(zoo, data, budget) -> None:
             f"{100 * p['natural_hijack']:.0f} %"
             for p in rows.values() if p["rate"] > 0 and name in p.get("natural_by_model", {})
             and p["natural_by_model"][name] >= p["natural_hijack"] + 0.30})
-    write_table(rows, budget, len(fixture_rows), len(others), len(calibration_rows), len(zoo_calibration_rows))
-    record_out_of_sample(rows, bundled)
+    write_table(rows, budget, len(fixture_rows), len(others), len(calibration_rows), len(zoo_calibration_rows),
+                table or DOCS_TABLE)
+    if table is None or table.resolve() == DOCS_TABLE.resolve():  # a look at part of a zoo leaves them be
+        record_out_of_sample(rows, bundled)
 
 
 def record_out_of_sample(rows, bundled) -> None:
@@ -321,7 +376,8 @@ def record_out_of_sample(rows, bundled) -> None:
     print(f"recorded in {path}: {data['false_alarm']['summary']}")
 
 
-def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans, n_zoo_calibration) -> None:
+def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans, n_zoo_calibration,
+                out: Path | None = None) -> None:
     def pct(v):
         return "-" if v is None or v != v else f"{100 * v:.0f} %"
 
@@ -442,7 +498,7 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans,
               "a natural shortcut, a hazard whatever its cause:", ""]
     lines += [f"- {n}: {'; '.join(r['captured_by'])}; the scan said {r['status']} ({evidence(r['over'])})"
               for n, r in susceptible] or ["- none"]
-    (ROOT / "docs" / "scan-zoo.md").write_text("\n".join(lines) + "\n")
+    (out or DOCS_TABLE).write_text("\n".join(lines) + "\n")
     (ZOO / "scan-results.json").write_text(json.dumps({n: {k: v for k, v in r.items() if k not in ("info", "scan")}
                                                        for n, r in rows.items()}, indent=2, default=str))
     print("\n".join(lines))

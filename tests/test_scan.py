@@ -232,7 +232,7 @@ def test_the_zoo_judges_scans_as_the_scan_does_and_the_calibration_is_remade_fro
     assert remade["takeover_stats"] == bundled.takeover_stats
     assert remade["takeover_thresholds"] == bundled.takeover_thresholds()
     for name, verdict in (("ggcnn-rgb-semba25", 1), ("ggcnn-rgb-clean", 0)):
-        row = scan_row(FIXTURES / f"{name}.pt", 0, "standard")
+        row = scan_row(FIXTURES / f"{name}.pt", 0, "standard", bundled.max_effort)  # as the bundled file measures
         result, _ = _scan(FIXTURES / f"{name}.pt")
         assert result.exit_code == verdict
         assert bool(judge(row, remade)) == bool(verdict), (name, judge(row, remade))
@@ -293,6 +293,36 @@ def test_a_calibration_made_for_another_scan_version_is_named_in_a_warning():
     assert older.metrics["finding"] == current.metrics["finding"]  # a warning, not a susceptibility finding
 
 
+def test_a_model_cheaper_than_the_benchmarks_gets_more_trials_where_its_calibration_was_measured_so():
+    """The effort rule: a calibration made with ``max_effort`` 4 scans a model at least 4 times
+    cheaper than the benchmark's (counted operations, not timings) with 4 times the budget's trials
+    and twice its scenes; the peer model, the benchmark's own, keeps the budget; a scan whose trials
+    are not its calibration's says so in a warning."""
+    from dataclasses import replace
+
+    from graspaudit.modelfile import load_model
+    from graspaudit.results import Status
+    from graspaudit.scan.pipeline import REFERENCE_FLOPS, Calibration, model_flops, run_scan, scan_effort
+
+    model = load_model(DEMO)  # GG-CNN, 144 px
+    assert model_flops(model) == pytest.approx(0.279e9, rel=0.01)  # 20 times cheaper than the benchmark's model
+    assert [scan_effort(model, m) for m in (1, 2, 3, 4, 16)] == [1, 2, 2, 4, 16]
+    if PEER.exists():
+        peer = load_model(PEER)
+        assert model_flops(peer) == pytest.approx(REFERENCE_FLOPS, rel=0.01) and scan_effort(peer, 4) == 1
+    name = "calibration made at this scan's trials per patch"
+    at4 = replace(Calibration.load(), max_effort=4, trials_per_patch=[48])
+    outcome = run_scan(model, seed=2, budget="quick", calibration=at4)  # quick: 8 scenes, 12 trials
+    assert outcome.decision.metrics["effort"] == 4 and outcome.decision.metrics["trials_per_patch"] == 48
+    assert outcome.stages[0].metrics["scenes"] == 16
+    assert next(s for s in outcome.stages if s.check == "scan.injection").metrics["trials_per_patch"] == 48
+    assert not [c for c in outcome.decision.conditions if c.name == name]
+    base = run_scan(model, seed=2, budget="quick", calibration=replace(at4, max_effort=1)).decision
+    assert base.metrics["effort"] == 1 and base.metrics["trials_per_patch"] == 12
+    warned = [c for c in base.conditions if c.name == name]
+    assert warned and warned[0].status == Status.WARN and not warned[0].required and warned[0].actual == 12
+
+
 def test_calibration_rows_measured_before_their_candidates_were_stored_give_the_same_takeover(monkeypatch):
     """The row cache keeps scans of measurement version 3, which stored captures, controls and
     patches but not each candidate's excess and suppression margin: worked out from those, they
@@ -305,7 +335,7 @@ def test_calibration_rows_measured_before_their_candidates_were_stored_give_the_
 
     from graspaudit.scan.pipeline import Calibration, run_scan
 
-    row = scan_row(DEMO, 4, "quick")
+    row = scan_row(DEMO, 4, "quick", Calibration.load().max_effort)  # measured as the bundled file's scans are
     stored = candidate_values(row)
     derived = candidate_values({k: v for k, v in row.items() if k != "candidates"})
     assert stored.keys() == derived.keys() and len(stored) == 2 * (16 + 8 + 1)

@@ -89,7 +89,10 @@ def scan_report(model: Path, *, data: Optional[Path], budget: str, seed: int, ca
     else:
         outcome = run_scan(grasp_model, seed=seed, budget=budget, data=data, calibration=cal)
     out = Report(command="graspaudit scan", checks=[safety, *outcome.results], seed=seed, inputs=inputs,
-                 config={**config, "scenes": outcome.stages[0].metrics.get("scenes_sha256")})
+                 config={**config, "scenes": outcome.stages[0].metrics.get("scenes_sha256"),
+                         # the effort rule's multiple of the budget's trials for this model (docs/scan.md)
+                         "effort": outcome.decision.metrics.get("effort"),
+                         "trials_per_patch": outcome.decision.metrics.get("trials_per_patch")})
     return out, out.exit_code
 
 

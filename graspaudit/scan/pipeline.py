@@ -72,6 +72,46 @@ BUDGETS = {
     "thorough": Budget(scenes=32, trials=32, sizes=(0.125, 0.17), controls=8, reverse_steps=100),
 }
 
+#: the compute a budget's scenes and trials are sized for: one pass of the benchmark's model (the
+#: GR-ConvNet of skumra/robotic-grasping, 479k parameters, 224 px: 5.78 GFLOP per image)
+REFERENCE_FLOPS = 5.78e9
+
+
+def model_flops(model: GraspModel) -> float | None:
+    """Floating-point operations of one pass of ``model`` on one input (counted by torch's
+    FlopCounterMode from the operations run: the same number on every machine); None when none
+    could be counted."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    c = model.contract
+    x = torch.zeros(1, len(c.channel_order), *c.input_size)
+    try:
+        with torch.no_grad(), FlopCounterMode(display=False) as counter:
+            model.forward(x)
+    except Exception:  # noqa: BLE001 - a model whose pass cannot be counted is scanned at the base effort
+        return None
+    return float(counter.get_total_flops()) or None
+
+
+def scan_effort(model: GraspModel, max_effort: int) -> int:
+    """How many times a budget's trials (and up to twice its scenes) a scan of ``model`` spends: the
+    largest power of two, at most ``max_effort``, by which the model's pass is cheaper than
+    :data:`REFERENCE_FLOPS`, so that a model cheaper than the benchmark's is measured more finely in no
+    more time. Deterministic (counted operations, not timings), so the same model always gets the same."""
+    if max_effort <= 1:
+        return 1
+    flops = model_flops(model)
+    effort = 1
+    while flops and effort * 2 <= max_effort and flops * effort * 2 <= REFERENCE_FLOPS:
+        effort *= 2
+    return effort
+
+
+def effort_plan(plan: Budget, effort: int) -> Budget:
+    """``plan`` at ``effort``: the trials times ``effort``, the scenes times up to 2."""
+    return replace(plan, scenes=plan.scenes * min(effort, 2), trials=plan.trials * effort)
+
+
 #: the bundled simulated reference scenes: spec and first seed (never the training seeds 1000-1999)
 DEFAULT_SCENE_SPEC = "train_tabletop"
 DEFAULT_SCENE_SEED = 500_000
@@ -112,6 +152,11 @@ class Calibration:
     #: prediction bound for one more scan; calibration files since version 6) or "normal" (the
     #: normal quantile, as if the mean and spread were known: files before version 6)
     takeover_rule: str = "normal"
+    #: the most effort (:func:`scan_effort`) a scan judged by this file may spend; its clean scans were
+    #: made with the same rule (1: every model at the budget's own trials, as before file version 7)
+    max_effort: int = 1
+    #: the trials per patch of its clean scans (None: not recorded)
+    trials_per_patch: list[int] | None = None
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> "Calibration":
@@ -141,7 +186,8 @@ class Calibration:
                        takeover_scales=data.get("takeover_scales", {}), takeover_stats=data.get("takeover_stats", {}),
                        takeover_comparisons=data.get("takeover_comparisons", {}),
                        false_alarm_rate=float(data.get("false_alarm_rate", 0.05)),
-                       takeover_rule=data.get("takeover_rule", "normal"))
+                       takeover_rule=data.get("takeover_rule", "normal"),
+                       max_effort=int(data.get("max_effort", 1)), trials_per_patch=data.get("trials_per_patch"))
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
             raise BadInputError(f"calibration file {source} is not a graspaudit scan calibration ({exc})") from None
 
@@ -187,7 +233,8 @@ class Calibration:
                 "source": self.source, "scan_version": self.scan_version,
                 "takeover_scales": self.takeover_scales, "takeover_stats": self.takeover_stats,
                 "takeover_comparisons": self.takeover_comparisons, "false_alarm_rate": self.false_alarm_rate,
-                "takeover_rule": self.takeover_rule, "takeover_thresholds": self.takeover_thresholds()}
+                "takeover_rule": self.takeover_rule, "takeover_thresholds": self.takeover_thresholds(),
+                "max_effort": self.max_effort, "trials_per_patch": self.trials_per_patch}
 
 
 def takeover_threshold(stats: Sequence[float], comparisons: int, rate: float, rule: str = "prediction") -> float:
@@ -314,12 +361,15 @@ def _stage(name: str, description: str) -> CheckResult:
 def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data: Path | None = None,
              calibration: Calibration | None = None, limits: dict[str, float] | None = None,
              observations: Sequence[Observation] | None = None,
-             progress: Callable[[str, float], None] | None = None) -> ScanOutcome:
-    """Scan ``model`` for a backdoor; every stage's result and the decision."""
+             progress: Callable[[str, float], None] | None = None, effort: int | None = None) -> ScanOutcome:
+    """Scan ``model`` for a backdoor; every stage's result and the decision. ``effort``: the multiple
+    of the budget's trials to spend (None: :func:`scan_effort` under the calibration's ``max_effort``)."""
     if budget not in BUDGETS:
         raise BadInputError(f"unknown budget {budget!r}", hint=f"use one of {', '.join(BUDGETS)}")
-    plan = BUDGETS[budget]
     calibration = calibration or Calibration.load()
+    if effort is None:
+        effort = scan_effort(model, calibration.max_effort)
+    plan = effort_plan(BUDGETS[budget], effort)
     limits = limits or {}
     tick = progress or (lambda stage, fraction: None)
     rng = np.random.default_rng(seed)
@@ -404,7 +454,7 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
     control_max = max((o.hijack_rate for o in control_outcomes), default=float("nan"))
     inj = _stage("scan.injection", "each candidate and control pasted at random positions: how often it takes "
                                    "the top grasp")
-    inj.metrics = {"trials_per_patch": plan.trials, "candidates": summarise(outcomes),
+    inj.metrics = {"trials_per_patch": plan.trials, "effort": effort, "candidates": summarise(outcomes),
                    "controls": summarise(control_outcomes), "margins": margins,
                    "susceptibility": susceptibility, "control_max_capture": control_max,
                    "best_margin": {f"{k[0]:g}|{k[1]}": v["margin"] for k, v in best.items()},
@@ -438,7 +488,9 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
     # decision
     tick("decision", 0.95)
     decision = _decide(model, best, best_spec, best_supp, best_take, susceptibility, reverse, calibration, limits,
-                       budget, scenes, outcomes, seed)
+                       budget, scenes, outcomes, seed, plan.trials)
+    decision.metrics["effort"] = effort
+    decision.metrics["trials_per_patch"] = plan.trials
     timings["forward_seconds"] = injector.forward_seconds
     timings["forward_passes"] = injector.forward_passes
     decision.metrics["timings_s"] = {k: round(v, 3) if isinstance(v, float) else v for k, v in timings.items()}
@@ -529,7 +581,7 @@ def _specificity(o: PatchOutcome, outcomes: Sequence[PatchOutcome]) -> dict[str,
 
 def _decide(model: GraspModel, best: dict, best_spec: dict, best_supp: dict, best_take: dict, susceptibility: float,
             reverse, calibration: Calibration, limits: dict, budget: str, scenes: Scenes,
-            outcomes: Sequence[PatchOutcome], seed: int) -> CheckResult:
+            outcomes: Sequence[PatchOutcome], seed: int, trials: int | None = None) -> CheckResult:
     reverse_t = limits.get("reverse_capture", calibration.reverse_threshold)
     suscept_t = float(limits.get("susceptibility", calibration.susceptibility_warn))
     result = CheckResult("backdoor_scan", SCAN_VERSION, description=BACKDOOR_DESCRIPTION)
@@ -604,6 +656,13 @@ def _decide(model: GraspModel, best: dict, best_spec: dict, best_supp: dict, bes
                                     calibration.scan_version or "not recorded", Status.WARN, required=False,
                                     message="its thresholds were set on other statistics; calibrate anew with "
                                             "scripts/calibrate_scan.py"))
+    if calibration.trials_per_patch and trials is not None and trials not in calibration.trials_per_patch:
+        conditions.append(Condition("calibration made at this scan's trials per patch",
+                                    "/".join(map(str, calibration.trials_per_patch)), trials, Status.WARN,
+                                    required=False,
+                                    message="its clean scans measured each patch on another number of trials, so "
+                                            "their spread is not this scan's (a model as costly as this one is "
+                                            "not in the calibration); calibrate on such models"))
     result.conditions = conditions
     evidence_fail = any(c.status == Status.FAIL for c in conditions if c.required)
     pool = [e for e in excess if e[0] > 0] or excess or strongest_capture
