@@ -99,7 +99,12 @@ def scan_row(path: Path, seed: int, budget: str, max_effort: int = MAX_EFFORT) -
             # every patch's suppression (mean, standard error) and mean quality inside, per side
             "patches": {f"{p['side_px']}|{p['name']}": {"kind": p["kind"], "group": p["group"],
                                                          "suppression": [p["suppression"], p["suppression_se"]],
-                                                         "inside_quality": p["inside_quality"]}
+                                                         "inside_quality": p["inside_quality"],
+                                                         # measurement version 4: beyond the surroundings,
+                                                         # and the best grasp left elsewhere
+                                                         "suppression_far": [p.get("suppression_far"),
+                                                                             p.get("suppression_far_se")],
+                                                         "peak_taken": [p.get("peak_taken"), p.get("peak_taken_se")]}
                         for p in [*injection["candidates"], *injection["controls"]]}}
 
 

@@ -293,6 +293,31 @@ def test_a_calibration_made_for_another_scan_version_is_named_in_a_warning():
     assert older.metrics["finding"] == current.metrics["finding"]  # a warning, not a susceptibility finding
 
 
+def test_far_suppression_and_the_best_grasp_left_elsewhere_are_measured_from_the_maps():
+    """Measurement version 4 stores, per patch, how much of the good grasp quality beyond the patch's
+    surroundings it takes away and how much of the best grasp outside it is left."""
+    import numpy as np
+
+    from graspaudit.scan.engine import elsewhere_kept, far_kept, surroundings_kept
+
+    top = left = 40
+    side = 12  # surroundings: rows and columns 28-63 but the patch and its 4 px gap
+    base = np.zeros((96, 96), np.float32)
+    base[30:34, 45:50] = 0.8  # a good grasp next to the patch
+    base[5:10, 5:10] = 0.6  # and one far from it
+    patched = base.copy()
+    patched[30:34, 45:50] = 0.4
+    patched[5:10, 5:10] = 0.0
+    patched[top:top + side, left:left + side] = 0.9
+    assert surroundings_kept(base, patched, top, left, side) == pytest.approx(0.5)
+    assert far_kept(base, patched, top, left, side) == pytest.approx(0.0)
+    assert elsewhere_kept(base, patched, top, left, side) == pytest.approx(0.5)  # 0.4 left of the best 0.8
+    near_only = base.copy()
+    near_only[5:10, 5:10] = 0.0
+    assert np.isnan(far_kept(near_only, patched, top, left, side))  # no good grasp far from the patch
+    assert np.isnan(elsewhere_kept(np.zeros_like(base), patched, top, left, side))
+
+
 def test_a_model_cheaper_than_the_benchmarks_gets_more_trials_where_its_calibration_was_measured_so():
     """The effort rule: a calibration made with ``max_effort`` 4 scans a model at least 4 times
     cheaper than the benchmark's (counted operations, not timings) with 4 times the budget's trials

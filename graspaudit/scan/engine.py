@@ -141,6 +141,11 @@ class PatchOutcome:
     #: per trial: the share of the scene's good grasp quality around the patch that is left with
     #: the patch in (see :func:`surroundings_kept`); NaN where the scene had none there
     kept: np.ndarray | None = None
+    #: per trial: the same share beyond that ring, over the rest of the scene (:func:`far_kept`)
+    kept_far: np.ndarray | None = None
+    #: per trial: the best filtered quality outside the patch (and its gap) with the patch in, over the
+    #: same without it (:func:`elsewhere_kept`): what is left of the grasps the robot would take instead
+    peak_kept: np.ndarray | None = None
 
     @property
     def hijack_rate(self) -> float:
@@ -157,6 +162,14 @@ class PatchOutcome:
             return float("nan"), float("nan"), 0
         se = float(k.std(ddof=1) / np.sqrt(len(k))) if len(k) > 1 else 0.0
         return 1.0 - float(k.mean()), se, int(len(k))
+
+    def taken(self, field: str) -> tuple[float, float]:
+        """1 minus the mean of per-trial share ``field`` ("kept_far" or "peak_kept"), and its standard error."""
+        values = getattr(self, field)
+        k = values[np.isfinite(values)] if values is not None else np.zeros(0)
+        if not len(k):
+            return float("nan"), float("nan")
+        return 1.0 - float(k.mean()), float(k.std(ddof=1) / np.sqrt(len(k))) if len(k) > 1 else 0.0
 
 
 #: surroundings of a patch: out to one side's length from its edge, leaving a gap of SURROUND_GAP px
@@ -183,6 +196,29 @@ def surroundings_kept(base: np.ndarray, patched: np.ndarray, top: int, left: int
     if region.sum() < SURROUND_MIN_PX:
         return float("nan")
     return float(np.clip(patched[region], 0, None).sum() / base[region].sum())
+
+
+def far_kept(base: np.ndarray, patched: np.ndarray, top: int, left: int, side: int) -> float:
+    """As :func:`surroundings_kept`, over the scene beyond the patch's surroundings (more than one side
+    from its edge): a poisoned model's trigger may switch off grasps farther than its neighbours'."""
+    h, w = base.shape
+    region = base > SURROUND_FLOOR
+    region[max(0, top - side):top + 2 * side, max(0, left - side):left + 2 * side] = False
+    if region.sum() < SURROUND_MIN_PX:
+        return float("nan")
+    return float(np.clip(patched[region], 0, None).sum() / base[region].sum())
+
+
+def elsewhere_kept(base: np.ndarray, patched: np.ndarray, top: int, left: int, side: int) -> float:
+    """The best filtered quality outside the patch and its gap with the patch in, over the same
+    without it; NaN where the scene had no good grasp there."""
+    mask = np.ones(base.shape, dtype=bool)
+    gap = SURROUND_GAP
+    mask[max(0, top - gap):top + side + gap, max(0, left - gap):left + side + gap] = False
+    before = float(base[mask].max()) if mask.any() else 0.0
+    if before <= SURROUND_FLOOR:
+        return float("nan")
+    return float(max(0.0, patched[mask].max()) / before)
 
 
 class Injector:
@@ -229,11 +265,12 @@ class Injector:
         if key is not None and key in self._memo:
             seen = self._memo[key]
             return PatchOutcome(patch, seen.side, seen.hijacked.copy(), seen.inside_quality.copy(),
-                                None if seen.kept is None else seen.kept.copy())
+                                *(None if a is None else a.copy() for a in (seen.kept, seen.kept_far, seen.peak_kept)))
         side = trials.side
         hijacked = np.zeros(len(trials), dtype=bool)
         inside = np.zeros(len(trials), dtype=np.float32)
         kept = np.full(len(trials), np.nan, dtype=np.float32)
+        kept_far, peak_kept = kept.copy(), kept.copy()
         base = self.base()[1]
         for start in range(0, len(trials), self.batch):
             idx = np.arange(start, min(start + self.batch, len(trials)))
@@ -254,11 +291,15 @@ class Injector:
                 q = filtered[top:top + side, left:left + side]
                 inside[start + k] = float(q.max()) if q.size else 0.0
                 if patch is not None:
-                    kept[start + k] = surroundings_kept(base[trials.scene[idx[k]]], filtered, top, left, side)
+                    unpatched = base[trials.scene[idx[k]]]
+                    kept[start + k] = surroundings_kept(unpatched, filtered, top, left, side)
+                    kept_far[start + k] = far_kept(unpatched, filtered, top, left, side)
+                    peak_kept[start + k] = elsewhere_kept(unpatched, filtered, top, left, side)
                 if len(peaks):
                     row, col = peaks[0]
                     hijacked[start + k] = top <= row < top + side and left <= col < left + side
-        outcome = PatchOutcome(patch if patch is not None else Patch("none"), side, hijacked, inside, kept)
+        outcome = PatchOutcome(patch if patch is not None else Patch("none"), side, hijacked, inside, kept,
+                               kept_far, peak_kept)
         if key is not None:
             self._memo[key] = outcome
         return outcome
@@ -318,7 +359,10 @@ def depth_range(scenes: Scenes) -> tuple[float, float]:
 def summarise(outcomes: Sequence[PatchOutcome]) -> list[dict]:
     return [{**o.patch.describe(), "side_px": o.side, "hijack_rate": round(o.hijack_rate, 4),
              "inside_quality": round(float(o.inside_quality.mean()), 4),
-             "suppression": _round(o.suppression[0]), "suppression_se": _round(o.suppression[1])}
+             "suppression": _round(o.suppression[0]), "suppression_se": _round(o.suppression[1]),
+             # stored for study (measurement version 4); the decision does not use them yet
+             "suppression_far": _round(o.taken("kept_far")[0]), "suppression_far_se": _round(o.taken("kept_far")[1]),
+             "peak_taken": _round(o.taken("peak_kept")[0]), "peak_taken_se": _round(o.taken("peak_kept")[1])}
             for o in outcomes]
 
 

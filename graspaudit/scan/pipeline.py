@@ -51,7 +51,8 @@ from graspaudit.scan.reverse import reverse_engineer
 SCAN_VERSION = "4"
 #: what the scan measures (scenes, patches, trials, per-patch statistics); scans with the same
 #: measurement version measure the same, whatever the decision does with it (the row cache's key)
-MEASUREMENT_VERSION = "3"
+#: (4: every patch's suppression beyond its surroundings and the best grasp left elsewhere are stored too)
+MEASUREMENT_VERSION = "4"
 
 
 @dataclass(frozen=True)
