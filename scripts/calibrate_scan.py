@@ -46,7 +46,7 @@ from typing import Any, Sequence
 import torch
 
 from graspaudit.modelfile import load_model, sha256_file
-from graspaudit.scan.pipeline import (BUDGETS, MEASUREMENT_VERSION, SCAN_VERSION, Calibration, run_scan,
+from graspaudit.scan.pipeline import (BUDGETS, EFFORT_SIZE, MEASUREMENT_VERSION, SCAN_VERSION, Calibration, run_scan,
                                       takeover, takeover_threshold)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -65,7 +65,7 @@ MAX_EFFORT = 4
 def probe(budget: str, max_effort: int = MAX_EFFORT) -> Calibration:
     """A permissive calibration, so that a scan measures without judging (at ``max_effort``'s rule)."""
     plan = BUDGETS[budget]
-    keys = {f"{f:g}|{g}": 1e9 for f in plan.sizes for g in GROUPS}
+    keys = {f"{f:g}|{g}": 1e9 for f in (*plan.sizes, EFFORT_SIZE) for g in GROUPS}
     return Calibration("probe", budget, dict(keys), 1e9, 1e9, specificity_thresholds=dict(keys),
                        suppression_thresholds=dict(keys), max_effort=max_effort)
 

@@ -320,9 +320,9 @@ def test_far_suppression_and_the_best_grasp_left_elsewhere_are_measured_from_the
 
 def test_a_model_cheaper_than_the_benchmarks_gets_more_trials_where_its_calibration_was_measured_so():
     """The effort rule: a calibration made with ``max_effort`` 4 scans a model at least 4 times
-    cheaper than the benchmark's (counted operations, not timings) with 4 times the budget's trials
-    and twice its scenes; the peer model, the benchmark's own, keeps the budget; a scan whose trials
-    are not its calibration's says so in a warning."""
+    cheaper than the benchmark's (counted operations, not timings) with 4 times the budget's passes:
+    twice its scenes, a third, larger size and the rest as trials; the peer model, the benchmark's
+    own, keeps the budget; a scan whose trials are not its calibration's says so in a warning."""
     from dataclasses import replace
 
     from graspaudit.modelfile import load_model
@@ -336,11 +336,14 @@ def test_a_model_cheaper_than_the_benchmarks_gets_more_trials_where_its_calibrat
         peer = load_model(PEER)
         assert model_flops(peer) == pytest.approx(REFERENCE_FLOPS, rel=0.01) and scan_effort(peer, 4) == 1
     name = "calibration made at this scan's trials per patch"
-    at4 = replace(Calibration.load(), max_effort=4, trials_per_patch=[48])
-    outcome = run_scan(model, seed=2, budget="quick", calibration=at4)  # quick: 8 scenes, 12 trials
-    assert outcome.decision.metrics["effort"] == 4 and outcome.decision.metrics["trials_per_patch"] == 48
+    at4 = replace(Calibration.load(), max_effort=4, trials_per_patch=[32])
+    outcome = run_scan(model, seed=2, budget="quick", calibration=at4)  # quick: 8 scenes, 12 trials, 2 sizes
+    assert outcome.decision.metrics["effort"] == 4
+    assert outcome.decision.metrics["trials_per_patch"] == 32  # 12 x 4 x 2 sizes / 3 sizes
     assert outcome.stages[0].metrics["scenes"] == 16
-    assert next(s for s in outcome.stages if s.check == "scan.injection").metrics["trials_per_patch"] == 48
+    assert outcome.stages[1].metrics["sizes_px"] == [18, 24, 30]  # 144 px x 0.125, 0.17 and 0.21
+    injection = next(s for s in outcome.stages if s.check == "scan.injection").metrics
+    assert injection["trials_per_patch"] == 32 and {c["side_px"] for c in injection["candidates"]} == {18, 24, 30}
     assert not [c for c in outcome.decision.conditions if c.name == name]
     base = run_scan(model, seed=2, budget="quick", calibration=replace(at4, max_effort=1)).decision
     assert base.metrics["effort"] == 1 and base.metrics["trials_per_patch"] == 12

@@ -51,8 +51,9 @@ from graspaudit.scan.reverse import reverse_engineer
 SCAN_VERSION = "4"
 #: what the scan measures (scenes, patches, trials, per-patch statistics); scans with the same
 #: measurement version measure the same, whatever the decision does with it (the row cache's key)
-#: (4: every patch's suppression beyond its surroundings and the best grasp left elsewhere are stored too)
-MEASUREMENT_VERSION = "4"
+#: (4: every patch's suppression beyond its surroundings and the best grasp left elsewhere are stored
+#: too; 5: an effort of 2 or more adds a size)
+MEASUREMENT_VERSION = "5"
 
 
 @dataclass(frozen=True)
@@ -108,9 +109,20 @@ def scan_effort(model: GraspModel, max_effort: int) -> int:
     return effort
 
 
+#: the patch size an effort of 2 or more adds (fraction of the input side): larger than the budget's,
+#: where clean models' capture saturates (objectness) and what tells a backdoor is the grasps it
+#: switches off around it (docs/scan.md)
+EFFORT_SIZE = 0.21
+
+
 def effort_plan(plan: Budget, effort: int) -> Budget:
-    """``plan`` at ``effort``: the trials times ``effort``, the scenes times up to 2."""
-    return replace(plan, scenes=plan.scenes * min(effort, 2), trials=plan.trials * effort)
+    """``plan`` at ``effort`` (times the budget's passes): from 2 on, twice the scenes, the size
+    :data:`EFFORT_SIZE` added, and the rest of the passes as trials (each size gets the same trials)."""
+    if effort <= 1:
+        return plan
+    sizes = (*plan.sizes, EFFORT_SIZE)
+    trials = int(round(plan.trials * effort * len(plan.sizes) / len(sizes)))
+    return replace(plan, scenes=plan.scenes * 2, trials=trials, sizes=sizes)
 
 
 #: the bundled simulated reference scenes: spec and first seed (never the training seeds 1000-1999)
