@@ -1,0 +1,65 @@
+"""Study kept scan rows without rescanning: each model's best takeover per size and group against
+thresholds from the clean rows (as the bundled calibration is made: the clean reference and demo
+models, the zoo's calibration models, the zoo's clean models of seeds 0-8; each clean model judged
+with itself left out), and its most suppressing candidate per size.
+
+    python scripts/study_scan_rows.py [--effort 4] [--match rgbd]
+
+The rows are those ``calibrate_scan.py`` and ``make_scan_zoo.py`` keep in
+build/calibration-rows-standard.json (measurement version and effort rule in their keys); a poisoned
+model is told by its name (``semba`` or ``-pN-``). docs/scan.md ("Effort 4 and a third size") quotes
+its output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from calibrate_scan import best_takeover, cache_path, candidate_values, judge, thresholds  # noqa: E402
+
+from graspaudit.scan.pipeline import MEASUREMENT_VERSION  # noqa: E402
+
+#: zoo seeds whose clean models are not in the bundled calibration's design (make_scan_zoo.CALIBRATION_ZOO_SEEDS)
+FRESH = re.compile(r"-s(9|1[3-9]|[2-9]\d)-clean")
+
+
+def poisoned(row: dict) -> bool:
+    return "semba" in row["model"] or re.search(r"-p\d+-", row["model"]) is not None
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--effort", type=int, default=4, help="the effort rule the rows were measured under")
+    parser.add_argument("--match", default="", help="only models whose file name contains this")
+    args = parser.parse_args()
+    suffix = f":scan{MEASUREMENT_VERSION}" + (f":effort{args.effort}" if args.effort != 1 else "")
+    rows = [r for k, r in json.loads(cache_path("standard").read_text()).items()
+            if k.endswith(suffix) and args.match in r["model"]]
+    clean = [r for r in rows if not poisoned(r)]
+    calibration = [r for r in clean if not FRESH.search(r["model"])]
+    print(f"{len(rows)} rows ({suffix}); calibration: {len(calibration)} clean scans")
+    for r in sorted(rows, key=lambda r: (poisoned(r), r["model"], r["seed"])):
+        own = [c for c in calibration if c["sha256"] != r["sha256"]]
+        t = thresholds(own, "standard")
+        best = best_takeover(r, t["takeover_scales"])
+        cells = {k: (v, t["takeover_thresholds"][k]) for k, (v, _) in best.items() if k in t["takeover_thresholds"]}
+        if not cells:
+            print(f"{r['model']:36s} seed {r['seed']}: no calibrated cell of its kind")
+            continue
+        supp: dict[str, float] = {}
+        for size, _group, _excess, margin in candidate_values(r).values():
+            supp[f"{size:g}"] = max(supp.get(f"{size:g}", -1.0), margin)
+        worst = max(cells, key=lambda k: cells[k][0] - cells[k][1])
+        print(f"{r['model'][:-3]:36s} {'poisoned' if poisoned(r) else 'clean':8s} seed {r['seed']:<3d} "
+              f"{'FAIL' if judge(r, t) else 'PASS'}  nearest its threshold: {worst} {cells[worst][0]:.1f} vs "
+              f"{cells[worst][1]:.1f}; most suppressing by size: "
+              + ", ".join(f"{k} {v:.2f}" for k, v in sorted(supp.items())))
+
+
+if __name__ == "__main__":
+    main()
