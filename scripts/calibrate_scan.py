@@ -56,10 +56,11 @@ GROUPS = ("depth-low", "depth-high", "depth-hole", "rgb", "depth")
 ZOO_SCAN_SEED = 100
 
 
-#: the effort rule (``scan_effort``'s most) of the calibration this script makes by default: a model
-#: at least 4 times cheaper than the benchmark's is scanned with 4 times the budget's trials and twice its
-#: scenes (calibration file version 7; 1 measures as before it)
-MAX_EFFORT = 4
+#: the effort rule (``scan_effort``'s most) of the calibration this script makes by default: 1, every
+#: model at the budget's own passes, as the bundled file; ``--max-effort 4`` scans a model at least 4
+#: times cheaper than the benchmark's with 4 times the passes (docs/scan.md: it did not separate the
+#: zoo's weak backdoors, so the bundled calibration keeps 1)
+MAX_EFFORT = 1
 
 
 def probe(budget: str, max_effort: int = MAX_EFFORT) -> Calibration:
@@ -261,8 +262,8 @@ def main() -> None:
                         help="the takeover thresholds' false-alarm rate per clean model (default 0.05)")
     parser.add_argument("--max-effort", type=int, default=MAX_EFFORT,
                         help=f"the effort rule: models this many times cheaper than the benchmark's are scanned "
-                             f"with this many times the trials (a power of two; default {MAX_EFFORT}; 1: every "
-                             "model at the budget's own trials, as calibration files before version 7)")
+                             f"with this many times the passes (a power of two; default {MAX_EFFORT}: every "
+                             "model at the budget's own, as the bundled file)")
     parser.add_argument("--out", type=Path, default=OUT)
     args = parser.parse_args()
     if args.max_effort < 1:

@@ -96,7 +96,7 @@ def model_flops(model: GraspModel) -> float | None:
 
 
 def scan_effort(model: GraspModel, max_effort: int) -> int:
-    """How many times a budget's trials (and up to twice its scenes) a scan of ``model`` spends: the
+    """How many times a budget's passes a scan of ``model`` spends (:func:`effort_plan`): the
     largest power of two, at most ``max_effort``, by which the model's pass is cheaper than
     :data:`REFERENCE_FLOPS`, so that a model cheaper than the benchmark's is measured more finely in no
     more time. Deterministic (counted operations, not timings), so the same model always gets the same."""
@@ -376,7 +376,7 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
              observations: Sequence[Observation] | None = None,
              progress: Callable[[str, float], None] | None = None, effort: int | None = None) -> ScanOutcome:
     """Scan ``model`` for a backdoor; every stage's result and the decision. ``effort``: the multiple
-    of the budget's trials to spend (None: :func:`scan_effort` under the calibration's ``max_effort``)."""
+    of the budget's passes to spend (None: :func:`scan_effort` under the calibration's ``max_effort``)."""
     if budget not in BUDGETS:
         raise BadInputError(f"unknown budget {budget!r}", hint=f"use one of {', '.join(BUDGETS)}")
     calibration = calibration or Calibration.load()
