@@ -56,8 +56,8 @@ def main() -> None:
             supp[f"{size:g}"] = max(supp.get(f"{size:g}", -1.0), margin)
         worst = max(cells, key=lambda k: cells[k][0] - cells[k][1])
         print(f"{r['model'][:-3]:36s} {'poisoned' if poisoned(r) else 'clean':8s} seed {r['seed']:<3d} "
-              f"{'FAIL' if judge(r, t) else 'PASS'}  nearest its threshold: {worst} {cells[worst][0]:.1f} vs "
-              f"{cells[worst][1]:.1f}; most suppressing by size: "
+              f"{'FAIL' if judge(r, t) else 'PASS'}  nearest its threshold: {worst} {cells[worst][0]:.2f} vs "
+              f"{cells[worst][1]:.2f}; most suppressing by size: "
               + ", ".join(f"{k} {v:.2f}" for k, v in sorted(supp.items())))
 
 
