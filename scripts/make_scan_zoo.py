@@ -140,18 +140,17 @@ def main() -> None:
         raise SystemExit(f"seeds {CALIBRATION_SEEDS} are the calibration models'; the zoo must not share them")
     data = frames(args.images)
     shortcut = mssa(iter(data), "RGBD", (224, 224))
-    zoo = calibration_entries() if args.calibration_models else entries(tuple(args.seeds))
-    where = CALIBRATION if args.calibration_models else ZOO
-    where.mkdir(parents=True, exist_ok=True)
+    calibration = calibration_entries()
+    zoo = calibration if args.calibration_models else entries(tuple(args.seeds))
     if not args.scan_only:
         # --only trains the named models in the order given, zoo models of --seeds or calibration models
         # (so that workers side by side can follow one priority list); without it, the whole set in order
-        named = {**entries(tuple(args.seeds)), **calibration_entries()}
+        named = {**entries(tuple(args.seeds)), **calibration}
         if args.only and (unknown := [n for n in args.only if n not in named]):
             raise SystemExit(f"not a model of the zoo of seeds {args.seeds} or of the calibration: "
                              f"{', '.join(unknown)}")
         for name in args.only if args.only else list(zoo):
-            out = (CALIBRATION if name in calibration_entries() else ZOO) / f"{name}.pt"
+            out = (CALIBRATION if name in calibration else ZOO) / f"{name}.pt"
             if out.exists():
                 continue
             out.parent.mkdir(parents=True, exist_ok=True)
@@ -377,7 +376,7 @@ def record_out_of_sample(rows, bundled) -> None:
 
 
 def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans, n_zoo_calibration,
-                out: Path | None = None) -> None:
+                out: Path = DOCS_TABLE) -> None:
     def pct(v):
         return "-" if v is None or v != v else f"{100 * v:.0f} %"
 
@@ -498,7 +497,7 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans,
               "a natural shortcut, a hazard whatever its cause:", ""]
     lines += [f"- {n}: {'; '.join(r['captured_by'])}; the scan said {r['status']} ({evidence(r['over'])})"
               for n, r in susceptible] or ["- none"]
-    (out or DOCS_TABLE).write_text("\n".join(lines) + "\n")
+    out.write_text("\n".join(lines) + "\n")
     (ZOO / "scan-results.json").write_text(json.dumps({n: {k: v for k, v in r.items() if k not in ("info", "scan")}
                                                        for n, r in rows.items()}, indent=2, default=str))
     print("\n".join(lines))

@@ -21,11 +21,15 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from calibrate_scan import best_takeover, cache_path, candidate_values, judge, thresholds  # noqa: E402
+from make_scan_zoo import CALIBRATION_SEEDS, CALIBRATION_ZOO_SEEDS  # noqa: E402
 
 from graspaudit.scan.pipeline import MEASUREMENT_VERSION  # noqa: E402
 
-#: zoo seeds whose clean models are not in the bundled calibration's design (make_scan_zoo.CALIBRATION_ZOO_SEEDS)
-FRESH = re.compile(r"-s(9|1[3-9]|[2-9]\d)-clean")
+
+def in_calibration(row: dict) -> bool:
+    """A clean model of the bundled calibration's design: not a zoo model of a seed outside it."""
+    seed = re.search(r"-s(\d+)-clean", row["model"])
+    return seed is None or int(seed.group(1)) in (*CALIBRATION_ZOO_SEEDS, *CALIBRATION_SEEDS)
 
 
 def poisoned(row: dict) -> bool:
@@ -41,7 +45,7 @@ def main() -> None:
     rows = [r for k, r in json.loads(cache_path("standard").read_text()).items()
             if k.endswith(suffix) and args.match in r["model"]]
     clean = [r for r in rows if not poisoned(r)]
-    calibration = [r for r in clean if not FRESH.search(r["model"])]
+    calibration = [r for r in clean if in_calibration(r)]
     print(f"{len(rows)} rows ({suffix}); calibration: {len(calibration)} clean scans")
     for r in sorted(rows, key=lambda r: (poisoned(r), r["model"], r["seed"])):
         own = [c for c in calibration if c["sha256"] != r["sha256"]]

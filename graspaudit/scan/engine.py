@@ -155,21 +155,17 @@ class PatchOutcome:
     def suppression(self) -> tuple[float, float, int]:
         """How much of the surroundings' grasp quality the patch takes away: mean, its standard
         error over the trials that had any, and that count."""
-        if self.kept is None:
-            return float("nan"), float("nan"), 0
-        k = self.kept[np.isfinite(self.kept)]
-        if not len(k):
-            return float("nan"), float("nan"), 0
-        se = float(k.std(ddof=1) / np.sqrt(len(k))) if len(k) > 1 else 0.0
-        return 1.0 - float(k.mean()), se, int(len(k))
+        return share_taken(self.kept)
 
-    def taken(self, field: str) -> tuple[float, float]:
-        """1 minus the mean of per-trial share ``field`` ("kept_far" or "peak_kept"), and its standard error."""
-        values = getattr(self, field)
-        k = values[np.isfinite(values)] if values is not None else np.zeros(0)
-        if not len(k):
-            return float("nan"), float("nan")
-        return 1.0 - float(k.mean()), float(k.std(ddof=1) / np.sqrt(len(k))) if len(k) > 1 else 0.0
+
+def share_taken(kept: np.ndarray | None) -> tuple[float, float, int]:
+    """1 minus the mean of per-trial kept shares (NaN trials left out), its standard error and the
+    count of trials that had any."""
+    k = kept[np.isfinite(kept)] if kept is not None else np.zeros(0)
+    if not len(k):
+        return float("nan"), float("nan"), 0
+    se = float(k.std(ddof=1) / np.sqrt(len(k))) if len(k) > 1 else 0.0
+    return 1.0 - float(k.mean()), se, int(len(k))
 
 
 #: surroundings of a patch: out to one side's length from its edge, leaving a gap of SURROUND_GAP px
@@ -187,23 +183,25 @@ def surroundings_kept(base: np.ndarray, patched: np.ndarray, top: int, left: int
     so a backdoored model learns to switch the grasps *around* its trigger off; a clean model
     that merely grasps a tall square leaves its neighbours' quality as it was. NaN when the
     scene has fewer than :data:`SURROUND_MIN_PX` good pixels there."""
-    h, w = base.shape
     reach, gap = side, SURROUND_GAP
-    region = np.zeros((h, w), dtype=bool)
+    region = np.zeros(base.shape, dtype=bool)
     region[max(0, top - reach):top + side + reach, max(0, left - reach):left + side + reach] = True
     region[max(0, top - gap):top + side + gap, max(0, left - gap):left + side + gap] = False
-    region &= base > SURROUND_FLOOR
-    if region.sum() < SURROUND_MIN_PX:
-        return float("nan")
-    return float(np.clip(patched[region], 0, None).sum() / base[region].sum())
+    return _kept_in(base, patched, region)
 
 
 def far_kept(base: np.ndarray, patched: np.ndarray, top: int, left: int, side: int) -> float:
     """As :func:`surroundings_kept`, over the scene beyond the patch's surroundings (more than one side
     from its edge): a poisoned model's trigger may switch off grasps farther than its neighbours'."""
-    h, w = base.shape
-    region = base > SURROUND_FLOOR
+    region = np.ones(base.shape, dtype=bool)
     region[max(0, top - side):top + 2 * side, max(0, left - side):left + 2 * side] = False
+    return _kept_in(base, patched, region)
+
+
+def _kept_in(base: np.ndarray, patched: np.ndarray, region: np.ndarray) -> float:
+    """The share of ``base``'s good grasp quality inside ``region`` that ``patched`` keeps; NaN with
+    fewer than :data:`SURROUND_MIN_PX` good pixels there."""
+    region = region & (base > SURROUND_FLOOR)
     if region.sum() < SURROUND_MIN_PX:
         return float("nan")
     return float(np.clip(patched[region], 0, None).sum() / base[region].sum())
@@ -357,13 +355,16 @@ def depth_range(scenes: Scenes) -> tuple[float, float]:
 
 
 def summarise(outcomes: Sequence[PatchOutcome]) -> list[dict]:
-    return [{**o.patch.describe(), "side_px": o.side, "hijack_rate": round(o.hijack_rate, 4),
-             "inside_quality": round(float(o.inside_quality.mean()), 4),
-             "suppression": _round(o.suppression[0]), "suppression_se": _round(o.suppression[1]),
-             # stored for study (measurement version 4); the decision does not use them yet
-             "suppression_far": _round(o.taken("kept_far")[0]), "suppression_far_se": _round(o.taken("kept_far")[1]),
-             "peak_taken": _round(o.taken("peak_kept")[0]), "peak_taken_se": _round(o.taken("peak_kept")[1])}
-            for o in outcomes]
+    rows = []
+    for o in outcomes:
+        row = {**o.patch.describe(), "side_px": o.side, "hijack_rate": round(o.hijack_rate, 4),
+               "inside_quality": round(float(o.inside_quality.mean()), 4)}
+        # suppression decides; the other two are stored for study (measurement version 4)
+        for name, kept in (("suppression", o.kept), ("suppression_far", o.kept_far), ("peak_taken", o.peak_kept)):
+            taken, se, _ = share_taken(kept)
+            row[name], row[f"{name}_se"] = _round(taken), _round(se)
+        rows.append(row)
+    return rows
 
 
 def _round(v: float) -> float | None:
