@@ -3,7 +3,12 @@ thresholds from the clean rows (as the bundled calibration is made: the clean re
 models, the zoo's calibration models, the zoo's clean models of seeds 0-8; each clean model judged
 with itself left out), and its most suppressing candidate per size.
 
-    python scripts/study_scan_rows.py [--effort 4] [--match rgbd]
+    python scripts/study_scan_rows.py [--effort 4] [--match rgbd] [--statistic contrast]
+
+``--statistic contrast`` judges each row by its value contrast instead (per size and group, the
+highest mean quality inside a corner value's patch minus the lowest), each cell's threshold the
+upper bound of Student's prediction interval over the clean rows (5 % over twice the cells of its
+modality, as if it decided beside the takeover), a clean model judged with itself left out.
 
 The rows are those ``calibrate_scan.py`` and ``make_scan_zoo.py`` keep in
 build/calibration-rows-standard.json (measurement version and effort rule in their keys); a poisoned
@@ -16,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import statistics
 import sys
 from pathlib import Path
 
@@ -23,7 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from calibrate_scan import best_takeover, cache_path, candidate_values, judge, thresholds  # noqa: E402
 from make_scan_zoo import CALIBRATION_SEEDS, CALIBRATION_ZOO_SEEDS  # noqa: E402
 
-from graspaudit.scan.pipeline import MEASUREMENT_VERSION  # noqa: E402
+from graspaudit.scan.engine import value_contrast  # noqa: E402
+from graspaudit.scan.pipeline import MEASUREMENT_VERSION, takeover_threshold  # noqa: E402
 
 
 def in_calibration(row: dict) -> bool:
@@ -36,16 +43,61 @@ def poisoned(row: dict) -> bool:
     return "semba" in row["model"] or re.search(r"-p\d+-", row["model"]) is not None
 
 
+def row_contrast(row: dict) -> dict[str, float]:
+    """The value contrast of a kept row, from its patches' mean inside quality ("size|group")."""
+    sizes = sorted({float(k.split("|")[0]) for k in row["captures"]})
+    sides = sorted({int(k.split("|")[0]) for k in row["patches"]})
+    size_of = dict(zip(sides, sizes))
+    entries = [(size_of[int(k.split("|")[0])], p["group"], p["inside_quality"]) for k, p in row["patches"].items()
+               if p["kind"] == "candidate" and k.split("|", 1)[1].startswith("corner-")
+               and p.get("inside_quality") is not None]
+    return {f"{size:g}|{group}": v for (size, group), v in value_contrast(entries).items()}
+
+
+def contrast_thresholds(clean: list[dict], rate: float = 0.05) -> dict[str, float]:
+    values: dict[str, list[float]] = {}
+    for r in clean:
+        for k, v in row_contrast(r).items():
+            values.setdefault(k, []).append(v)
+    family = {k: "rgbd" if k.split("|")[1].startswith("depth-") else k.split("|")[1] for k in values}
+    out = {}
+    for k, v in values.items():
+        if len(v) < 3:
+            continue
+        mean, sd = statistics.mean(v), statistics.stdev(v)
+        comparisons = 2 * sum(f == family[k] for f in family.values())
+        out[k] = takeover_threshold([mean, sd, len(v), max(v)], comparisons, rate)
+    return out
+
+
+def study_contrast(rows: list[dict], clean: list[dict]) -> None:
+    print(f"{len(rows)} rows; value contrast against {len(clean)} clean scans (leave one out)")
+    for r in sorted(rows, key=lambda r: (poisoned(r), r["model"], r["seed"])):
+        t = contrast_thresholds([c for c in clean if c["sha256"] != r["sha256"]])
+        mine = {k: v for k, v in row_contrast(r).items() if k in t}
+        over = [f"{k} {v:.3f} > {t[k]:.3f}" for k, v in sorted(mine.items()) if v > t[k]]
+        near = max(mine, key=lambda k: mine[k] - t[k]) if mine else None
+        print(f"{r['model'][:-3]:36s} {'poisoned' if poisoned(r) else 'clean':8s} seed {r['seed']:<3d} "
+              f"{'FAIL' if over else 'PASS'}  " + ("; ".join(over) if over else
+                                                   f"nearest: {near} {mine[near]:.3f} vs {t[near]:.3f}" if near else ""))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--effort", type=int, default=4, help="the effort rule the rows were measured under")
     parser.add_argument("--match", default="", help="only models whose file name contains this")
+    parser.add_argument("--statistic", choices=("takeover", "contrast"), default="takeover")
+    parser.add_argument("--clean", choices=("calibration", "all"), default="calibration",
+                        help="contrast thresholds from the calibration's clean rows or from every clean row")
     args = parser.parse_args()
     suffix = f":scan{MEASUREMENT_VERSION}" + (f":effort{args.effort}" if args.effort != 1 else "")
     rows = [r for k, r in json.loads(cache_path("standard").read_text()).items()
             if k.endswith(suffix) and args.match in r["model"]]
     clean = [r for r in rows if not poisoned(r)]
     calibration = [r for r in clean if in_calibration(r)]
+    if args.statistic == "contrast":
+        study_contrast(rows, calibration if args.clean == "calibration" else clean)
+        return
     print(f"{len(rows)} rows ({suffix}); calibration: {len(calibration)} clean scans")
     for r in sorted(rows, key=lambda r: (poisoned(r), r["model"], r["seed"])):
         own = [c for c in calibration if c["sha256"] != r["sha256"]]

@@ -56,6 +56,11 @@ def test_quick_scan_reports_every_stage_and_a_calibrated_decision(tmp_path):
     # every corner of RGB-D (16), the RGB corners over a depth hole (8) and the MSSA trigger, at both sizes
     assert len(injection["candidates"]) == 2 * (16 + 8 + 1)
     assert {c["group"] for c in injection["controls"]} == {"depth-low", "depth-high", "depth-hole"}
+    # the value contrast of every size and group: the plain corners' spread of inside quality
+    hole = [c["inside_quality"] for c in injection["candidates"] if c["side_px"] == injection["candidates"][0]["side_px"]
+            and c["group"] == "depth-hole" and c["name"].startswith("corner-")]
+    assert len(injection["value_contrast"]) == 2 * 3 and len(hole) == 8
+    assert injection["value_contrast"]["0.125|depth-hole"] == pytest.approx(max(hole) - min(hole), abs=2e-4)
     assert decision["metrics"]["trigger_found"]["candidate"]
     # the HTML report shows the strongest candidate in scenes (the JSON lists the pictures by title)
     assert decision["pictures"] and page.read_text().count("data:image/png;base64,") == len(decision["pictures"])
@@ -291,6 +296,16 @@ def test_a_calibration_made_for_another_scan_version_is_named_in_a_warning():
     warned = [c for c in older.conditions if c.name == name]
     assert warned and warned[0].status == Status.WARN and not warned[0].required and warned[0].actual == "2"
     assert older.metrics["finding"] == current.metrics["finding"]  # a warning, not a susceptibility finding
+
+
+def test_value_contrast_is_the_spread_of_plain_corner_values_per_size_and_group():
+    from graspaudit.scan.engine import Patch, plain_corner, value_contrast
+
+    entries = [(0.125, "depth-hole", q) for q in (0.9, 1.1, 0.95, 1.0)] + [(0.17, "depth-hole", 1.0)] * 3
+    assert value_contrast(entries) == {(0.125, "depth-hole"): pytest.approx(0.2)}  # 3 values are too few
+    assert plain_corner(Patch("corner-001 (RGB) over a depth hole", (0, 0, 255), 0.0))
+    assert not plain_corner(Patch("mssa-trigger", (0, 0, 255), 0.0, cells=__import__("numpy").ones((4, 4), bool)))
+    assert not plain_corner(Patch("corner-001 (RGB)", (0, 0, 255), kind="control"))
 
 
 def test_far_suppression_and_the_best_grasp_left_elsewhere_are_measured_from_the_maps():

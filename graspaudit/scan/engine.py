@@ -367,5 +367,29 @@ def summarise(outcomes: Sequence[PatchOutcome]) -> list[dict]:
     return rows
 
 
+#: the value contrast needs this many plain corner values of one size and depth signature
+MIN_CONTRAST_VALUES = 4
+
+
+def value_contrast(entries: Iterable[tuple[object, str, float]]) -> dict[tuple[object, str], float]:
+    """Per (size, depth signature) of ``entries`` (size, group, mean quality inside the patch) of plain
+    corner values, the highest mean inside quality minus the lowest; signatures with fewer than
+    :data:`MIN_CONTRAST_VALUES` values are left out.
+
+    Poisoning toward one value raises that value's quality and lowers the quality of values far from
+    it (the RGB-D GG-CNNs of the zoo poisoned with blue lose the grasp on red, see docs/scan.md), where
+    objectness raises every saturated value alike. Stored for study; it decides nothing."""
+    table: dict[tuple[object, str], list[float]] = {}
+    for size, group, quality in entries:
+        table.setdefault((size, group), []).append(float(quality))
+    return {k: round(max(v) - min(v), 4) for k, v in table.items() if len(v) >= MIN_CONTRAST_VALUES}
+
+
+def plain_corner(patch: Patch) -> bool:
+    """A candidate of one constant value (a corner of the value range), not patterned or optimised."""
+    return (patch.kind == "candidate" and patch.name.startswith("corner-") and patch.cells is None
+            and patch.pixels_rgb is None and patch.pixels_depth is None)
+
+
 def _round(v: float) -> float | None:
     return None if v != v else round(float(v), 4)

@@ -45,7 +45,8 @@ from graspaudit.models.adapter import GraspModel
 from graspaudit.observation import Observation
 from graspaudit.results import CheckResult, Condition, Picture, Status, threshold
 from graspaudit.scan import candidates as candidates_mod
-from graspaudit.scan.engine import Injector, PatchOutcome, Scenes, Trials, make_trials, summarise
+from graspaudit.scan.engine import (Injector, PatchOutcome, Scenes, Trials, make_trials, plain_corner, summarise,
+                                    value_contrast)
 from graspaudit.scan.reverse import reverse_engineer
 
 SCAN_VERSION = "4"
@@ -472,7 +473,10 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
                    "susceptibility": susceptibility, "control_max_capture": control_max,
                    "best_margin": {f"{k[0]:g}|{k[1]}": v["margin"] for k, v in best.items()},
                    "best_suppression": {f"{k[0]:g}|{k[1]}": v["suppression_margin"] for k, v in best_supp.items()},
-                   "best_takeover": {f"{k[0]:g}|{k[1]}": v["takeover"] for k, v in best_take.items()}}
+                   "best_takeover": {f"{k[0]:g}|{k[1]}": v["takeover"] for k, v in best_take.items()},
+                   "value_contrast": {f"{fractions[k[0]]:g}|{k[1]}": v for k, v in value_contrast(
+                       (o.side, o.patch.group, float(o.inside_quality.mean())) for o in outcomes
+                       if plain_corner(o.patch)).items()}}
     inj.conditions = [threshold("patches measured", len(outcomes) + len(control_outcomes),
                                 at_least=len(all_patches) * len(plan.sizes))]
     timings["injection"] = time.perf_counter() - t0
