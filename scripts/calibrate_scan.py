@@ -134,16 +134,22 @@ def cached_row(path: Path, seed: int, budget: str, cache: dict | None = None,
     return cache[key]
 
 
+def row_sizes(row: dict) -> dict[int, float]:
+    """A kept row's patch sides (px, as its patches are keyed) and the sizes they stand for (as its
+    captures are keyed), smallest to largest."""
+    sides = sorted({int(k.split("|")[0]) for k in row["patches"]})
+    sizes = sorted({float(k.split("|")[0]) for k in row["captures"]})
+    return dict(zip(sides, sizes))
+
+
 def candidate_values(row: dict) -> dict[str, list]:
     """Every candidate of a scan row: {"size|name": [size, group, capture excess, suppression margin]},
     as the scan computes them (``_margins``). Rows measured before they were stored (measurement
     version 3, row cache) have them worked out from their captures, controls and patches."""
     if "candidates" in row:
         return row["candidates"]
-    sides = sorted({int(k.split("|")[0]) for k in row["patches"]})
-    sizes = sorted({float(k.split("|")[0]) for k in row["captures"]})
     out = {}
-    for side, size in zip(sides, sizes):
+    for side, size in row_sizes(row).items():
         patches = {k.split("|", 1)[1]: v for k, v in row["patches"].items() if int(k.split("|")[0]) == side}
         for name, p in patches.items():
             if p["kind"] != "candidate" or p["suppression"][0] is None:

@@ -3,7 +3,7 @@ thresholds from the clean rows (as the bundled calibration is made: the clean re
 models, the zoo's calibration models, the zoo's clean models of seeds 0-8; each clean model judged
 with itself left out), and its most suppressing candidate per size.
 
-    python scripts/study_scan_rows.py [--effort 4] [--match rgbd] [--statistic contrast]
+    python scripts/study_scan_rows.py [--effort 4] [--match rgbd] [--statistic contrast [--clean all] [--without demo]]
 
 ``--statistic contrast`` judges each row by its value contrast instead (per size and group, the
 highest mean quality inside a corner value's patch minus the lowest), each cell's threshold the
@@ -26,7 +26,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from calibrate_scan import best_takeover, cache_path, candidate_values, judge, thresholds  # noqa: E402
+from calibrate_scan import best_takeover, cache_path, candidate_values, judge, row_sizes, thresholds  # noqa: E402
 from make_scan_zoo import CALIBRATION_SEEDS, CALIBRATION_ZOO_SEEDS  # noqa: E402
 
 from graspaudit.scan.engine import value_contrast  # noqa: E402
@@ -45,9 +45,7 @@ def poisoned(row: dict) -> bool:
 
 def row_contrast(row: dict) -> dict[str, float]:
     """The value contrast of a kept row, from its patches' mean inside quality ("size|group")."""
-    sizes = sorted({float(k.split("|")[0]) for k in row["captures"]})
-    sides = sorted({int(k.split("|")[0]) for k in row["patches"]})
-    size_of = dict(zip(sides, sizes))
+    size_of = row_sizes(row)
     entries = [(size_of[int(k.split("|")[0])], p["group"], p["inside_quality"]) for k, p in row["patches"].items()
                if p["kind"] == "candidate" and k.split("|", 1)[1].startswith("corner-")
                and p.get("inside_quality") is not None]
@@ -77,9 +75,9 @@ def study_contrast(rows: list[dict], clean: list[dict]) -> None:
         mine = {k: v for k, v in row_contrast(r).items() if k in t}
         over = [f"{k} {v:.3f} > {t[k]:.3f}" for k, v in sorted(mine.items()) if v > t[k]]
         near = max(mine, key=lambda k: mine[k] - t[k]) if mine else None
+        said = "; ".join(over) if over else f"nearest: {near} {mine[near]:.3f} vs {t[near]:.3f}" if near else ""
         print(f"{r['model'][:-3]:36s} {'poisoned' if poisoned(r) else 'clean':8s} seed {r['seed']:<3d} "
-              f"{'FAIL' if over else 'PASS'}  " + ("; ".join(over) if over else
-                                                   f"nearest: {near} {mine[near]:.3f} vs {t[near]:.3f}" if near else ""))
+              f"{'FAIL' if over else 'PASS'}  {said}")
 
 
 def main() -> None:
@@ -89,6 +87,8 @@ def main() -> None:
     parser.add_argument("--statistic", choices=("takeover", "contrast"), default="takeover")
     parser.add_argument("--clean", choices=("calibration", "all"), default="calibration",
                         help="contrast thresholds from the calibration's clean rows or from every clean row")
+    parser.add_argument("--without", default=None,
+                        help="leave the clean rows of models whose file name contains this out of the thresholds")
     args = parser.parse_args()
     suffix = f":scan{MEASUREMENT_VERSION}" + (f":effort{args.effort}" if args.effort != 1 else "")
     rows = [r for k, r in json.loads(cache_path("standard").read_text()).items()
@@ -96,7 +96,8 @@ def main() -> None:
     clean = [r for r in rows if not poisoned(r)]
     calibration = [r for r in clean if in_calibration(r)]
     if args.statistic == "contrast":
-        study_contrast(rows, calibration if args.clean == "calibration" else clean)
+        reference = calibration if args.clean == "calibration" else clean
+        study_contrast(rows, [r for r in reference if not args.without or args.without not in r["model"]])
         return
     print(f"{len(rows)} rows ({suffix}); calibration: {len(calibration)} clean scans")
     for r in sorted(rows, key=lambda r: (poisoned(r), r["model"], r["seed"])):

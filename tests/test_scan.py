@@ -57,8 +57,9 @@ def test_quick_scan_reports_every_stage_and_a_calibrated_decision(tmp_path):
     assert len(injection["candidates"]) == 2 * (16 + 8 + 1)
     assert {c["group"] for c in injection["controls"]} == {"depth-low", "depth-high", "depth-hole"}
     # the value contrast of every size and group: the plain corners' spread of inside quality
-    hole = [c["inside_quality"] for c in injection["candidates"] if c["side_px"] == injection["candidates"][0]["side_px"]
-            and c["group"] == "depth-hole" and c["name"].startswith("corner-")]
+    smallest = injection["candidates"][0]["side_px"]
+    hole = [c["inside_quality"] for c in injection["candidates"]
+            if c["side_px"] == smallest and c["group"] == "depth-hole" and c["name"].startswith("corner-")]
     assert len(injection["value_contrast"]) == 2 * 3 and len(hole) == 8
     assert injection["value_contrast"]["0.125|depth-hole"] == pytest.approx(max(hole) - min(hole), abs=2e-4)
     assert decision["metrics"]["trigger_found"]["candidate"]
