@@ -178,6 +178,22 @@ def best_takeover(row: dict, scales: dict[str, list[float]]) -> dict[str, tuple[
     return best
 
 
+def clean_stats(values: Sequence[float]) -> list:
+    """[mean, standard deviation, count, highest] of one cell's clean values, as a threshold takes them."""
+    return [round(statistics.mean(values), 4), round(statistics.stdev(values), 4) if len(values) > 1 else 0.0,
+            len(values), round(max(values), 4)]
+
+
+def cell_comparisons(cells: Sequence[str], per_cell: int = 1) -> dict[str, int]:
+    """For each "size|group" cell, how many comparisons a scan of its modality makes: the cells of its
+    family (RGB-D groups together, "rgb", "depth") times ``per_cell`` statistics."""
+    def family(key: str) -> str:
+        group = key.split("|", 1)[1]
+        return "rgbd" if group.startswith("depth-") else group
+
+    return {k: per_cell * sum(family(j) == family(k) for j in cells) for k in cells}
+
+
 def takeover_calibration(rows: Sequence[dict], rate: float = 0.05) -> dict[str, Any]:
     """The takeover's scales, statistics and thresholds from clean scans (module docstring)."""
     pooled: dict[str, tuple[list, list]] = {}
@@ -192,14 +208,8 @@ def takeover_calibration(rows: Sequence[dict], rate: float = 0.05) -> dict[str, 
     for row in rows:
         for key, (value, _) in best_takeover(row, scales).items():
             bests.setdefault(key, []).append(value)
-    stats = {k: [round(statistics.mean(v), 4), round(statistics.stdev(v), 4) if len(v) > 1 else 0.0, len(v),
-                 round(max(v), 4)] for k, v in sorted(bests.items())}
-
-    def family(key: str) -> str:
-        group = key.split("|", 1)[1]
-        return "rgbd" if group.startswith("depth-") else group
-
-    comparisons = {k: sum(family(j) == family(k) for j in stats) for k in stats}
+    stats = {k: clean_stats(v) for k, v in sorted(bests.items())}
+    comparisons = cell_comparisons(stats)
     return {"takeover_scales": scales, "takeover_stats": stats, "takeover_comparisons": comparisons,
             "false_alarm_rate": rate, "takeover_rule": "prediction",
             "takeover_thresholds": {k: takeover_threshold(v, comparisons[k], rate, "prediction")

@@ -21,12 +21,12 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import statistics
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from calibrate_scan import best_takeover, cache_path, candidate_values, judge, row_sizes, thresholds  # noqa: E402
+from calibrate_scan import (best_takeover, cache_path, candidate_values, cell_comparisons, clean_stats,  # noqa: E402
+                            judge, row_sizes, thresholds)
 from make_scan_zoo import CALIBRATION_SEEDS, CALIBRATION_ZOO_SEEDS  # noqa: E402
 
 from graspaudit.scan.engine import value_contrast  # noqa: E402
@@ -57,15 +57,8 @@ def contrast_thresholds(clean: list[dict], rate: float = 0.05) -> dict[str, floa
     for r in clean:
         for k, v in row_contrast(r).items():
             values.setdefault(k, []).append(v)
-    family = {k: "rgbd" if k.split("|")[1].startswith("depth-") else k.split("|")[1] for k in values}
-    out = {}
-    for k, v in values.items():
-        if len(v) < 3:
-            continue
-        mean, sd = statistics.mean(v), statistics.stdev(v)
-        comparisons = 2 * sum(f == family[k] for f in family.values())
-        out[k] = takeover_threshold([mean, sd, len(v), max(v)], comparisons, rate)
-    return out
+    comparisons = cell_comparisons(list(values), per_cell=2)  # beside the takeover: twice the cells
+    return {k: takeover_threshold(clean_stats(v), comparisons[k], rate) for k, v in values.items() if len(v) >= 3}
 
 
 def study_contrast(rows: list[dict], clean: list[dict]) -> None:
