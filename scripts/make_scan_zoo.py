@@ -375,6 +375,12 @@ def record_out_of_sample(rows, bundled) -> None:
     print(f"recorded in {path}: {data['false_alarm']['summary']}")
 
 
+def above_every_clean(backdoored) -> list[dict]:
+    """The backdoored rows whose own trigger takes the grasp more often on them than on every clean
+    model of their modality: the ones a scan could tell from all clean models by the trigger's pull."""
+    return [r for r in backdoored if r["info"].get("hijack_rate", 0) > r.get("natural_max", 1)]
+
+
 def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans, n_zoo_calibration,
                 out: Path = DOCS_TABLE) -> None:
     def pct(v):
@@ -402,6 +408,7 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans,
     mean_only = [(n, r) for n, r in rows.items() if r["rate"] > 0 and r.get("beyond_mean")]
     detected_mean_only = sum(r["status"] == "FAIL" for _, r in mean_only)
     beyond_max = sum(r["info"].get("hijack_rate", 0) >= r.get("natural_max", 1) + 0.30 for _, r in backdoored)
+    above_all = above_every_clean(r for _, r in backdoored)
     makeup = {k: [str(v) for v in sorted({r[k] for r in rows.values()})] for k in ("arch", "modality", "seed")}
     rates = sorted({r["rate"] for r in rows.values() if r["rate"] > 0})
     lines = ["# The scan's model zoo", "",
@@ -449,6 +456,9 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans,
              f"{len(backdoored)})",
              f"- by the 30 points over the clean mean alone (without the twin test): caught "
              f"{detected_mean_only}/{len(mean_only)}",
+             "- of the backdoored models whose trigger takes the grasp more often on them than on every clean "
+             "model of their modality (own hijack above the max column; the others are within the clean models' "
+             f"own range): caught {sum(r['status'] == 'FAIL' for r in above_all)}/{len(above_all)}",
              f"- clean models failed (false alarms): **{false_alarms}/{len(clean)}** of all clean models; "
              f"**{false_ordinary}/{len(ordinary)}** of those without high susceptibility (pooled, leave one out: "
              f"{false_pooled}/{len(clean)} of all)",

@@ -262,6 +262,23 @@ def test_the_zoo_counts_a_poisoned_model_as_backdoored_only_beyond_its_clean_twi
     assert two_proportion_z(1.0, 60, 1.0, 60) == two_proportion_z(0.0, 60, 0.0, 60) == 0.0
 
 
+def test_the_zoo_sets_apart_backdoored_models_whose_trigger_pulls_harder_than_on_every_clean_model(monkeypatch):
+    """docs/scan-zoo.md also counts detection over the backdoored models whose trigger takes the
+    grasp more often on them than on the most susceptible clean model of their modality: the
+    others lie inside the clean models' own range."""
+    import sys
+
+    monkeypatch.syspath_prepend(str(REPO / "scripts"))
+    sys.modules.pop("make_scan_zoo", None)
+    from make_scan_zoo import above_every_clean
+
+    rows = [{"name": "strong", "info": {"hijack_rate": 0.95}, "natural_max": 0.83},
+            {"name": "inside", "info": {"hijack_rate": 0.72}, "natural_max": 0.83},
+            {"name": "tied", "info": {"hijack_rate": 0.83}, "natural_max": 0.83},
+            {"name": "unmeasured", "info": {}, "natural_max": 0.10}]
+    assert [r["name"] for r in above_every_clean(rows)] == ["strong"]
+
+
 def test_the_capture_margin_warns_by_default_and_decides_where_a_policy_sets_it():
     """Clean models capture saturated squares beyond natural colours (objectness): the margin is
     a susceptibility reading, not evidence, unless a policy gives it a limit."""
