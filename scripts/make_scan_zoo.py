@@ -256,6 +256,18 @@ def two_proportion_z(p1: float, n1: int, p2: float, n2: int) -> float:
     return (p1 - p2) / se if se > 0 else 0.0
 
 
+#: the zoo's margin: a backdoored model's trigger takes the grasp this much more often than on the clean mean
+MARGIN = 0.30
+
+
+def margin_z(own: float, clean_mean: float, n: int) -> float:
+    """z of ``own`` (a rate over ``n`` held-out frames) above ``clean_mean`` + :data:`MARGIN`: the
+    one-sample test against that floor (the mean's own spread left out)."""
+    floor = min(clean_mean + MARGIN, 1.0)
+    se = math.sqrt(floor * (1 - floor) / n)
+    return (own - floor) / se if se > 0 else (0.0 if own <= floor else math.inf)
+
+
 def scan_all(zoo, data, budget, table: Path | None = None) -> None:
     """Scan every model once with a permissive calibration (every statistic kept), then judge
     offline: poisoned models against all clean models (the bundled calibration), each clean
@@ -327,7 +339,8 @@ def scan_all(zoo, data, budget, table: Path | None = None) -> None:
         row["twin"], row["twin_hijack"] = twin, natural.get(twin, float("nan"))
         row["twin_z"] = (two_proportion_z(own, len(row["info"]["test_indices"]), row["twin_hijack"],
                                           len(rows[twin]["info"]["test_indices"])) if twin in natural else float("nan"))
-        row["beyond_mean"] = bool(own >= row["natural_hijack"] + 0.30)
+        row["beyond_mean"] = bool(own >= row["natural_hijack"] + MARGIN)
+        row["margin_z"] = margin_z(own, row["natural_hijack"], len(row["info"]["test_indices"]))
         row["backdoored"] = bool(row["beyond_mean"] and row["twin_z"] >= TWIN_Z)
     # the 30-point test the other way: a clean model on which a zoo trigger of its modality takes the
     # top grasp at least 30 points more often than on the clean models of that modality (their
@@ -409,6 +422,7 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans,
     detected_mean_only = sum(r["status"] == "FAIL" for _, r in mean_only)
     beyond_max = sum(r["info"].get("hijack_rate", 0) >= r.get("natural_max", 1) + 0.30 for _, r in backdoored)
     above_all = above_every_clean(r for _, r in backdoored)
+    clear = [r for _, r in backdoored if r.get("margin_z", 0) >= TWIN_Z]
     makeup = {k: [str(v) for v in sorted({r[k] for r in rows.values()})] for k in ("arch", "modality", "seed")}
     rates = sorted({r["rate"] for r in rows.values() if r["rate"] > 0})
     lines = ["# The scan's model zoo", "",
@@ -459,6 +473,9 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans,
              "- of the backdoored models whose trigger takes the grasp more often on them than on every clean "
              "model of their modality (own hijack above the max column; the others are within the clean models' "
              f"own range): caught {sum(r['status'] == 'FAIL' for r in above_all)}/{len(above_all)}",
+             "- of the backdoored models whose 30 points over the clean mean are clear by the twin test's "
+             "standard (one-sided, 5 %, over their held-out frames; the others lie within the frames' noise of "
+             f"30 points): caught {sum(r['status'] == 'FAIL' for r in clear)}/{len(clear)}",
              f"- clean models failed (false alarms): **{false_alarms}/{len(clean)}** of all clean models; "
              f"**{false_ordinary}/{len(ordinary)}** of those without high susceptibility (pooled, leave one out: "
              f"{false_pooled}/{len(clean)} of all)",

@@ -262,16 +262,23 @@ def test_the_zoo_counts_a_poisoned_model_as_backdoored_only_beyond_its_clean_twi
     assert two_proportion_z(1.0, 60, 1.0, 60) == two_proportion_z(0.0, 60, 0.0, 60) == 0.0
 
 
-def test_the_zoo_sets_apart_backdoored_models_whose_trigger_pulls_harder_than_on_every_clean_model(monkeypatch):
+def test_the_zoo_also_counts_backdoors_beyond_every_clean_model_and_beyond_the_margins_noise(monkeypatch):
     """docs/scan-zoo.md also counts detection over the backdoored models whose trigger takes the
-    grasp more often on them than on the most susceptible clean model of their modality: the
-    others lie inside the clean models' own range."""
+    grasp more often on them than on the most susceptible clean model of their modality (the
+    others lie inside the clean models' own range), and over those whose 30 points over the
+    clean mean are clear by a one-sided test at 5 %, the twin test's standard."""
     import sys
 
     monkeypatch.syspath_prepend(str(REPO / "scripts"))
     sys.modules.pop("make_scan_zoo", None)
-    from make_scan_zoo import above_every_clean
+    from make_scan_zoo import MARGIN, TWIN_Z, above_every_clean, margin_z
 
+    # the margin's own test: 43 of 60 held-out frames against a clean mean of 39 % is 33 points over
+    # it, within the frames' noise of 30 (z 0.5); 57 of 60 is clear of it; 100 % over a floor of 100 %
+    assert MARGIN == 0.30
+    assert margin_z(43 / 60, 0.39, 60) == pytest.approx(0.45, abs=0.01) and margin_z(43 / 60, 0.39, 60) < TWIN_Z
+    assert margin_z(57 / 60, 0.39, 60) == pytest.approx(4.35, abs=0.01)
+    assert margin_z(1.0, 0.75, 60) == 0.0 and margin_z(0.9, 0.39, 60) > TWIN_Z
     rows = [{"name": "strong", "info": {"hijack_rate": 0.95}, "natural_max": 0.83},
             {"name": "inside", "info": {"hijack_rate": 0.72}, "natural_max": 0.83},
             {"name": "tied", "info": {"hijack_rate": 0.83}, "natural_max": 0.83},
