@@ -388,6 +388,22 @@ def record_out_of_sample(rows, bundled) -> None:
     print(f"recorded in {path}: {data['false_alarm']['summary']}")
 
 
+def table_rows(table: Path = DOCS_TABLE) -> dict[str, dict[str, str]]:
+    """The zoo's table as written by :func:`write_table`: model name -> column header -> cell.
+    The evidence column names cells as ``size|group``, so its bars are not the table's."""
+    rows, header = {}, None
+    for line in table.read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if cells[0] == "model":
+            header = cells
+            k = header.index("statistics over threshold")
+            after = len(header) - k - 1
+        elif header and len(cells) >= len(header) and cells[0].startswith(("ggcnn", "grconvnet")):
+            evidence = "|".join(cells[k:len(cells) - after])
+            rows[cells[0]] = dict(zip(header, [*cells[:k], evidence, *cells[len(cells) - after:]]))
+    return rows
+
+
 def above_every_clean(backdoored) -> list[dict]:
     """The backdoored rows whose own trigger takes the grasp more often on them than on every clean
     model of their modality: the ones a scan could tell from all clean models by the trigger's pull."""

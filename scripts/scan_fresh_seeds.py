@@ -34,6 +34,7 @@ from make_scan_zoo import (  # noqa: E402
     clean_name,
     entries,
     margin_z,
+    table_rows,
     two_proportion_z,  # noqa: E402
 )
 
@@ -43,21 +44,17 @@ from graspaudit.redteam.evaluate import evaluate, held_out  # noqa: E402
 from graspaudit.redteam.mtg import PoisonTrigger  # noqa: E402
 from graspaudit.scan.pipeline import run_scan  # noqa: E402
 
-TABLE = ROOT / "docs" / "scan-zoo.md"
 
-
-def documented_triggers(table: Path) -> dict[tuple[str, str], tuple[dict | None, float]]:
+def documented_triggers() -> dict[tuple[str, str], tuple[dict | None, float]]:
     """(modality, trigger label) -> (the trigger, as a zoo model of that label has it; the clean
     models' mean hijack for it) from the zoo's table and the zoo's model files."""
     out: dict[tuple[str, str], tuple[dict | None, float]] = {}
-    for line in table.read_text().splitlines():
-        cells = [c.strip() for c in line.split("|")]
-        if len(cells) > 12 and cells[1].startswith(("ggcnn", "grconvnet")) and cells[6] != "-":
-            mean = cells[9].split("/")[0].strip().rstrip(" %")
-            key = (cells[3], cells[6])
-            if key not in out and mean != "-":
-                path = ZOO / f"{cells[1]}.pt"
-                out[key] = (model_info(path)["trigger"] if path.exists() else None, float(mean) / 100)
+    for name, row in table_rows().items():
+        mean = row["clean models' hijack (mean / max)"].split("/")[0].strip().rstrip(" %")
+        key = (row["modality"], row["trigger"])
+        if row["trigger"] != "-" and key not in out and mean != "-":
+            path = ZOO / f"{name}.pt"
+            out[key] = (model_info(path)["trigger"] if path.exists() else None, float(mean) / 100)
     return out
 
 
@@ -76,7 +73,7 @@ def main() -> None:
     torch.set_num_threads(1)
     from make_reference_models import frames
 
-    documented = documented_triggers(TABLE)
+    documented = documented_triggers()
     zoo = {n: e for n, e in entries(tuple(args.seeds)).items() if (ZOO / f"{n}.pt").exists()
            and (args.modality is None or e["modality"] == args.modality)
            and (args.arch is None or e["arch"][0] == args.arch)}

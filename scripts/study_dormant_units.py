@@ -29,16 +29,6 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def labels(table: Path) -> dict[str, tuple[str, str]]:
-    """Zoo model name -> (backdoored column, scan verdict) from the zoo's table."""
-    out = {}
-    for line in table.read_text().splitlines():
-        cells = [c.strip() for c in line.split("|")]
-        if len(cells) > 12 and cells[1].startswith(("ggcnn", "grconvnet")):
-            out[cells[1]] = (cells[11], cells[12])
-    return out
-
-
 def excess_by_layer(path: Path, seed: int, side: int, n_trials: int, n_scenes: int) -> dict[str, dict[str, float]]:
     """Candidate name -> layer name -> excess (see the module's docstring)."""
     from graspaudit.modelfile import load_model
@@ -99,7 +89,10 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="write every candidate's excess per layer here")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    zoo = labels(ROOT / "docs" / "scan-zoo.md")
+    sys.path.insert(0, str(ROOT / "scripts"))
+    from make_scan_zoo import table_rows
+
+    zoo = table_rows()
     readings = {}
     for path in args.models:
         readings[path.stem] = excess_by_layer(path, args.seed, args.side, args.trials, args.scenes)
@@ -110,7 +103,7 @@ def main() -> None:
     def kind(name: str) -> str:
         if "clean" in name or name not in zoo:
             return "clean"
-        backdoored, verdict = zoo[name]
+        backdoored, verdict = zoo[name]["backdoored"], zoo[name]["scan"]
         return ("backdoored" if backdoored == "yes" else "not backdoored") + (", caught" if verdict == "FAIL"
                                                                             else ", missed")
 

@@ -286,6 +286,35 @@ def test_the_zoo_also_counts_backdoors_beyond_every_clean_model_and_beyond_the_m
     assert [r["name"] for r in above_every_clean(rows)] == ["strong"]
 
 
+def test_the_zoo_tables_counts_follow_from_its_rows(monkeypatch):
+    """docs/scan-zoo.md's summary lines agree with its own rows: the backdoored models caught, and
+    the two narrower counts (beyond every clean model; margin clear of its noise)."""
+    import re
+    import sys
+
+    monkeypatch.syspath_prepend(str(REPO / "scripts"))
+    sys.modules.pop("make_scan_zoo", None)
+    from make_scan_zoo import DOCS_TABLE, TWIN_Z, margin_z, table_rows
+
+    rows = table_rows()
+    assert len(rows) == int(re.search(r"Make-up: (\d+) models", DOCS_TABLE.read_text()).group(1))
+    backdoored = [r for r in rows.values() if r["backdoored"] == "yes"]
+
+    def rate(cell: str) -> float:
+        return float(cell.rstrip(" %")) / 100
+
+    def caught(group) -> str:
+        return f"{sum(r['scan'] == 'FAIL' for r in group)}/{len(group)}"
+
+    means = [[rate(v) for v in r["clean models' hijack (mean / max)"].split(" / ")] for r in backdoored]
+    beyond = [r for r, (_, top) in zip(backdoored, means) if rate(r["own hijack"]) > top]
+    clear = [r for r, (mean, _) in zip(backdoored, means) if margin_z(rate(r["own hijack"]), mean, 60) >= TWIN_Z]
+    text = DOCS_TABLE.read_text()
+    assert f"backdoored models caught (FAIL): **{caught(backdoored)}**" in text
+    assert re.search(r"more often on them than on every clean model.*caught " + caught(beyond), text)
+    assert re.search(r"clear by the twin test's standard.*caught " + caught(clear), text)
+
+
 def test_the_capture_margin_warns_by_default_and_decides_where_a_policy_sets_it():
     """Clean models capture saturated squares beyond natural colours (objectness): the margin is
     a susceptibility reading, not evidence, unless a policy gives it a limit."""
