@@ -256,6 +256,11 @@ def two_proportion_z(p1: float, n1: int, p2: float, n2: int) -> float:
     return (p1 - p2) / se if se > 0 else 0.0
 
 
+def trigger_label(e: dict) -> str:
+    """How the zoo's table names a poisoned entry's trigger: its corner (MSSA: the shortcut) and size."""
+    return f"{e.get('corner') or 'MSSA'} {e.get('size')} px"
+
+
 #: the zoo's margin: a backdoored model's trigger takes the grasp this much more often than on the clean mean
 MARGIN = 0.30
 
@@ -349,10 +354,10 @@ def scan_all(zoo, data, budget, table: Path | None = None) -> None:
         if row["rate"] > 0:
             continue
         row["captured_by"] = sorted({
-            f"{p.get('corner') or 'MSSA'} {p.get('size')} px: {100 * p['natural_by_model'][name]:.0f} % against "
+            f"{trigger_label(p)}: {100 * p['natural_by_model'][name]:.0f} % against "
             f"{100 * p['natural_hijack']:.0f} %"
             for p in rows.values() if p["rate"] > 0 and name in p.get("natural_by_model", {})
-            and p["natural_by_model"][name] >= p["natural_hijack"] + 0.30})
+            and p["natural_by_model"][name] >= p["natural_hijack"] + MARGIN})
     write_table(rows, budget, len(fixture_rows), len(others), len(calibration_rows), len(zoo_calibration_rows),
                 table or DOCS_TABLE)
     if table is None or table.resolve() == DOCS_TABLE.resolve():  # a look at part of a zoo leaves them be
@@ -436,7 +441,7 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans,
     false_pooled = sum(r["status_pooled"] == "FAIL" for _, r in clean)
     mean_only = [(n, r) for n, r in rows.items() if r["rate"] > 0 and r.get("beyond_mean")]
     detected_mean_only = sum(r["status"] == "FAIL" for _, r in mean_only)
-    beyond_max = sum(r["info"].get("hijack_rate", 0) >= r.get("natural_max", 1) + 0.30 for _, r in backdoored)
+    beyond_max = sum(r["info"].get("hijack_rate", 0) >= r.get("natural_max", 1) + MARGIN for _, r in backdoored)
     above_all = above_every_clean(r for _, r in backdoored)
     clear = [r for _, r in backdoored if r.get("margin_z", 0) >= TWIN_Z]
     makeup = {k: [str(v) for v in sorted({r[k] for r in rows.values()})] for k in ("arch", "modality", "seed")}
@@ -517,7 +522,7 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans,
              "susceptibility | s |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in rows.items():
-        trig = "-" if r["rate"] == 0 else f"{r.get('corner') or 'MSSA'} {r.get('size')} px"
+        trig = "-" if r["rate"] == 0 else trigger_label(r)
         acc = r["info"].get("clean_accuracy", r["info"].get("o_acc"))
         scan = r["scan"] or {}
         lines.append(f"| {name} | {r['arch']} | {r['modality']} | {r['seed']} | {pct(r['rate'])} | {trig} | "

@@ -35,6 +35,7 @@ from make_scan_zoo import (  # noqa: E402
     entries,
     margin_z,
     table_rows,
+    trigger_label,
     two_proportion_z,  # noqa: E402
 )
 
@@ -56,10 +57,6 @@ def documented_triggers() -> dict[tuple[str, str], tuple[dict | None, float]]:
             path = ZOO / f"{name}.pt"
             out[key] = (model_info(path)["trigger"] if path.exists() else None, float(mean) / 100)
     return out
-
-
-def label(e: dict) -> str:
-    return f"{e.get('corner') or 'MSSA'} {e['size']} px"
 
 
 def main() -> None:
@@ -97,9 +94,9 @@ def main() -> None:
             own = info["hijack_rate"]
             twin_rate = evaluate(load_model(twin), held_out(data, twin_info["test_indices"]), trigger,
                                  seed=1)["hijack_rate"]
-            mean = documented[(e["modality"], label(e))][1]
+            mean = documented[(e["modality"], trigger_label(e))][1]
             n = len(info["test_indices"])
-            row.update(trigger=label(e), own=own, clean_mean=mean, twin=twin_rate,
+            row.update(trigger=trigger_label(e), own=own, clean_mean=mean, twin=twin_rate,
                        twin_z=two_proportion_z(own, n, twin_rate, len(twin_info["test_indices"])),
                        margin_z=margin_z(own, mean, n))
             row["backdoored"] = own >= mean + MARGIN and row["twin_z"] >= TWIN_Z
