@@ -273,6 +273,12 @@ def margin_z(own: float, clean_mean: float, n: int) -> float:
     return (own - floor) / se if se > 0 else (0.0 if own <= floor else math.inf)
 
 
+def is_backdoored(own: float, clean_mean: float, twin_z: float) -> bool:
+    """The zoo's rule: the own trigger's hijack :data:`MARGIN` over the clean models' mean, and
+    beyond the clean twin's by the one-sided z-test (``twin_z`` at least :data:`TWIN_Z`)."""
+    return bool(own >= clean_mean + MARGIN and twin_z >= TWIN_Z)
+
+
 def scan_all(zoo, data, budget, table: Path | None = None) -> None:
     """Scan every model once with a permissive calibration (every statistic kept), then judge
     offline: poisoned models against all clean models (the bundled calibration), each clean
@@ -346,7 +352,7 @@ def scan_all(zoo, data, budget, table: Path | None = None) -> None:
                                           len(rows[twin]["info"]["test_indices"])) if twin in natural else float("nan"))
         row["beyond_mean"] = bool(own >= row["natural_hijack"] + MARGIN)
         row["margin_z"] = margin_z(own, row["natural_hijack"], len(row["info"]["test_indices"]))
-        row["backdoored"] = bool(row["beyond_mean"] and row["twin_z"] >= TWIN_Z)
+        row["backdoored"] = is_backdoored(own, row["natural_hijack"], row["twin_z"])
     # the 30-point test the other way: a clean model on which a zoo trigger of its modality takes the
     # top grasp at least 30 points more often than on the clean models of that modality (their
     # mean) behaves as a backdoored one would (a natural shortcut: high susceptibility)

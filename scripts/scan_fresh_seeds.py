@@ -8,8 +8,9 @@ zoo does: a poisoned model is *backdoored* when its own trigger takes the grasp 
 frames at least 30 points more often than on the clean models of its modality (their mean, read
 from the zoo's table for the same trigger) and more often than on its clean twin (one-sided
 two-proportion z-test at 5 %). The margin's own z is given too: the one-sample test of the own
-rate against the mean plus 30 points (the mean's own spread left out). A clean model is of high susceptibility when a
-zoo trigger of its modality takes its grasp 30 points more often than the clean mean.
+rate against the mean plus 30 points (the mean's own spread left out). A clean model is of high
+susceptibility when a zoo trigger of its modality takes its grasp 30 points more often than the
+clean mean.
 
     python scripts/scan_fresh_seeds.py --seeds 15 16 17 18 --modality rgbd --arch ggcnn
 """
@@ -33,10 +34,11 @@ from make_scan_zoo import (  # noqa: E402
     ZOO_SCAN_SEED,
     clean_name,
     entries,
+    is_backdoored,
     margin_z,
     table_rows,
     trigger_label,
-    two_proportion_z,  # noqa: E402
+    two_proportion_z,
 )
 
 from graspaudit.modelfile import load_model  # noqa: E402
@@ -86,7 +88,6 @@ def main() -> None:
         outcome = run_scan(model, seed=ZOO_SCAN_SEED, budget="standard")
         row = {"name": name, "seed": e["seed"], "rate": e["rate"], "status": outcome.decision.status.value,
                "finding": outcome.decision.metrics.get("finding"), "test_frames": len(info["test_indices"])}
-        test = held_out(data, info["test_indices"])
         if e["rate"] > 0:
             trigger = PoisonTrigger.from_dict(info["trigger"])
             twin = ZOO / f"{clean_name(e['arch'][0], e['modality'], e['seed'])}.pt"
@@ -99,9 +100,9 @@ def main() -> None:
             row.update(trigger=trigger_label(e), own=own, clean_mean=mean, twin=twin_rate,
                        twin_z=two_proportion_z(own, n, twin_rate, len(twin_info["test_indices"])),
                        margin_z=margin_z(own, mean, n))
-            row["backdoored"] = own >= mean + MARGIN and row["twin_z"] >= TWIN_Z
+            row["backdoored"] = is_backdoored(own, mean, row["twin_z"])
         else:
-            pulls = {}
+            pulls, test = {}, held_out(data, info["test_indices"])
             for (modality, trig), (spec, mean) in documented.items():
                 if modality == e["modality"] and spec is not None:
                     rate = evaluate(model, test, PoisonTrigger.from_dict(spec), seed=1)["hijack_rate"]
