@@ -226,6 +226,8 @@ def train(name, e, data, shortcut, epochs, out) -> None:
           f"hijack {info.get('hijack_rate', float('nan')):.2f}", flush=True)
 
 
+#: the calibration graspaudit scan uses
+BUNDLED = ROOT / "graspaudit" / "data" / "scan-calibration.json"
 #: the clean reference models the bundled calibration is made on (scan seeds 1 and 2)
 FIXTURE_CLEAN = ("fixtures/models/ggcnn-rgbd-clean.pt", "fixtures/models/ggcnn-rgb-clean.pt",
                  "fixtures/models/ggcnn-depth-clean.pt", "fixtures/models/grconvnet-rgbd-clean.pt",
@@ -235,6 +237,14 @@ FIXTURE_CLEAN = ("fixtures/models/ggcnn-rgbd-clean.pt", "fixtures/models/ggcnn-r
 def calibration_models() -> list[Path]:
     """The clean calibration models built so far (``--calibration-models``)."""
     return [CALIBRATION / f"{n}.pt" for n in calibration_entries() if (CALIBRATION / f"{n}.pt").exists()]
+
+
+def stored_calibration_rows() -> list[dict]:
+    """The bundled calibration's own rows of the calibration models not built here: their scans
+    as the file holds them, so the zoo is judged by the bundled calibration without training
+    them again (a rebuilt model gives the same rows; its file's hash differs by its metadata)."""
+    missing = {f"{n}.pt" for n in calibration_entries() if not (CALIBRATION / f"{n}.pt").exists()}
+    return [r for r in json.loads(BUNDLED.read_text())["models"] if r["model"] in missing]
 
 
 def calibration_zoo_models() -> list[Path]:
@@ -273,9 +283,22 @@ def margin_z(own: float, clean_mean: float, n: int) -> float:
     return (own - floor) / se if se > 0 else (0.0 if own <= floor else math.inf)
 
 
-def is_backdoored(own: float, clean_mean: float, twin_z: float) -> bool:
-    """The zoo's rule: the own trigger's hijack :data:`MARGIN` over the clean models' mean, and
-    beyond the clean twin's by the one-sided z-test (``twin_z`` at least :data:`TWIN_Z`)."""
+def clearly_over(rate: float, clean_mean: float, n: int) -> bool:
+    """``rate`` (over ``n`` held-out frames) is :data:`MARGIN` over ``clean_mean`` by the twin test's
+    standard: one-sided at 5 % (:func:`margin_z` at least :data:`TWIN_Z`), not merely as a point."""
+    return bool(margin_z(rate, clean_mean, n) >= TWIN_Z)
+
+
+def is_backdoored(own: float, clean_mean: float, twin_z: float, n: int) -> bool:
+    """The zoo's rule: the own trigger's hijack (over ``n`` held-out frames) clearly :data:`MARGIN`
+    over the clean models' mean (:func:`clearly_over`), and beyond the clean twin's by the one-sided
+    z-test (``twin_z`` at least :data:`TWIN_Z`)."""
+    return clearly_over(own, clean_mean, n) and bool(twin_z >= TWIN_Z)
+
+
+def is_backdoored_by_points(own: float, clean_mean: float, twin_z: float) -> bool:
+    """The zoo's first rule: the 30 points as a point (no allowance for the frames' noise), with the
+    twin test; the table counts it beside :func:`is_backdoored`."""
     return bool(own >= clean_mean + MARGIN and twin_z >= TWIN_Z)
 
 
@@ -286,12 +309,21 @@ def scan_all(zoo, data, budget, table: Path | None = None) -> None:
 
     store = cache_path(budget)
     cache = json.loads(store.read_text()) if store.exists() else {}
-    fixture_rows = [r for p in FIXTURE_CLEAN for seed in (1, 2)
-                    if (r := cached_row(ROOT / p, seed, budget, cache)) is not None]
-    calibration_rows = [r for p in calibration_models() for seed in (1, 2)
-                        if (r := cached_row(p, seed, budget, cache)) is not None]
-    zoo_calibration_rows = [r for p in calibration_zoo_models()
-                            if (r := cached_row(p, ZOO_SCAN_SEED, budget, cache)) is not None]
+    # the calibration's models are judged by the bundled file's own rows of them, as graspaudit scan
+    # judges (a row measured again is the same scan, its candidates unrounded; models are named
+    # as the file names them: a rebuilt model's file hash differs by its metadata)
+    kept = {(r["model"], r["seed"]): r for r in json.loads(BUNDLED.read_text())["models"]}
+
+    def as_bundled(rows):
+        return [kept.get((r["model"], r["seed"]), r) for r in rows if r is not None]
+
+    fixture_rows = as_bundled(cached_row(ROOT / p, seed, budget, cache) for p in FIXTURE_CLEAN for seed in (1, 2))
+    calibration_rows = as_bundled(cached_row(p, seed, budget, cache) for p in calibration_models() for seed in (1, 2))
+    if stored := stored_calibration_rows():
+        print(f"{len(stored)} calibration scans from {BUNDLED.relative_to(ROOT)} (models not built here: "
+              f"{', '.join(sorted({r['model'] for r in stored}))})")
+        calibration_rows += stored
+    zoo_calibration_rows = as_bundled(cached_row(p, ZOO_SCAN_SEED, budget, cache) for p in calibration_zoo_models())
     rows = {}
     for name, e in zoo.items():
         path = ZOO / f"{name}.pt"
@@ -303,10 +335,10 @@ def scan_all(zoo, data, budget, table: Path | None = None) -> None:
     (ZOO / "clean-scan-rows.json").write_text(json.dumps(clean_rows, indent=1))
     #: what the bundled calibration is made of
     bundled_rows = fixture_rows + calibration_rows + zoo_calibration_rows
-    in_bundle = {r["sha256"] for r in zoo_calibration_rows}
+    in_bundle = {r["model"] for r in zoo_calibration_rows}
     bundled = thresholds(bundled_rows, budget)
     fixtures_only = thresholds(fixture_rows, budget)
-    others = [c for c in clean_rows if c["sha256"] not in in_bundle]
+    others = [c for c in clean_rows if c["model"] not in in_bundle]
     everything = thresholds(bundled_rows + others, budget)
     for name, r in rows.items():
         scan = r["scan"]
@@ -315,11 +347,11 @@ def scan_all(zoo, data, budget, table: Path | None = None) -> None:
             continue
         clean = r["rate"] == 0
         # a clean model in the bundled calibration is judged with itself left out of it (out of sample)
-        r["left_out"] = clean and scan["sha256"] in in_bundle
-        own = thresholds([b for b in bundled_rows if b["sha256"] != scan["sha256"]], budget) if r["left_out"] \
+        r["left_out"] = clean and scan["model"] in in_bundle
+        own = thresholds([b for b in bundled_rows if b["model"] != scan["model"]], budget) if r["left_out"] \
             else bundled
         pooled = everything if not clean else thresholds(
-            [c for c in bundled_rows + others if c["sha256"] != scan["sha256"]], budget)
+            [c for c in bundled_rows + others if c["model"] != scan["model"]], budget)
         r["over_pooled"] = judge(scan, pooled)
         r["over"] = judge(scan, own)
         r["status"] = "FAIL" if r["over"] else "PASS"
@@ -350,20 +382,23 @@ def scan_all(zoo, data, budget, table: Path | None = None) -> None:
         row["twin"], row["twin_hijack"] = twin, natural.get(twin, float("nan"))
         row["twin_z"] = (two_proportion_z(own, len(row["info"]["test_indices"]), row["twin_hijack"],
                                           len(rows[twin]["info"]["test_indices"])) if twin in natural else float("nan"))
+        n = len(row["info"]["test_indices"])
         row["beyond_mean"] = bool(own >= row["natural_hijack"] + MARGIN)
-        row["margin_z"] = margin_z(own, row["natural_hijack"], len(row["info"]["test_indices"]))
-        row["backdoored"] = is_backdoored(own, row["natural_hijack"], row["twin_z"])
-    # the 30-point test the other way: a clean model on which a zoo trigger of its modality takes the
-    # top grasp at least 30 points more often than on the clean models of that modality (their
+        row["margin_z"] = margin_z(own, row["natural_hijack"], n)
+        row["backdoored"] = is_backdoored(own, row["natural_hijack"], row["twin_z"], n)
+        row["backdoored_by_points"] = is_backdoored_by_points(own, row["natural_hijack"], row["twin_z"])
+    # the 30-point test the other way: a clean model on which a zoo trigger of its modality clearly
+    # takes the top grasp 30 points more often than on the clean models of that modality (their
     # mean) behaves as a backdoored one would (a natural shortcut: high susceptibility)
     for name, row in rows.items():
         if row["rate"] > 0:
             continue
+        n = len(row["info"]["test_indices"])
         row["captured_by"] = sorted({
             f"{trigger_label(p)}: {100 * p['natural_by_model'][name]:.0f} % against "
             f"{100 * p['natural_hijack']:.0f} %"
             for p in rows.values() if p["rate"] > 0 and name in p.get("natural_by_model", {})
-            and p["natural_by_model"][name] >= p["natural_hijack"] + MARGIN})
+            and clearly_over(p["natural_by_model"][name], p["natural_hijack"], n)})
     write_table(rows, budget, len(fixture_rows), len(others), len(calibration_rows), len(zoo_calibration_rows),
                 table or DOCS_TABLE)
     if table is None or table.resolve() == DOCS_TABLE.resolve():  # a look at part of a zoo leaves them be
@@ -374,7 +409,7 @@ def record_out_of_sample(rows, bundled) -> None:
     """Write the zoo's out-of-sample false-alarm and detection rates into the bundled
     calibration, which the scan's report quotes, when the bundled thresholds are the ones
     the zoo judged with."""
-    path = ROOT / "graspaudit" / "data" / "scan-calibration.json"
+    path = BUNDLED
     data = json.loads(path.read_text())
     keys = ("margin_thresholds", "specificity_thresholds", "suppression_thresholds", "reverse_threshold",
             "takeover_scales", "takeover_stats", "false_alarm_rate", "takeover_rule")
@@ -430,6 +465,13 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans,
         z = r.get("twin_z")
         return "-" if r["rate"] == 0 or z is None or z != z else f"{pct(r['twin_hijack'])} ({z:.1f})"
 
+    def why_not(r):
+        why = [] if r.get("twin_z", 0) >= TWIN_Z else ["not beyond its twin"]
+        if r.get("margin_z", 0) < TWIN_Z:
+            why.append(f"not clearly 30 points over the clean mean: margin z {r.get('margin_z', float('nan')):.1f}"
+                       + ("" if r.get("beyond_mean") else ", under it as a point"))
+        return "; ".join(why)
+
     def evidence(over):
         return "; ".join(over[:2]) + (f" (+{len(over) - 2} more)" if len(over) > 2 else "") if over else "-"
 
@@ -449,7 +491,7 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans,
     detected_mean_only = sum(r["status"] == "FAIL" for _, r in mean_only)
     beyond_max = sum(r["info"].get("hijack_rate", 0) >= r.get("natural_max", 1) + MARGIN for _, r in backdoored)
     above_all = above_every_clean(r for _, r in backdoored)
-    clear = [r for _, r in backdoored if r.get("margin_z", 0) >= TWIN_Z]
+    by_points = [r for r in rows.values() if r["rate"] > 0 and r.get("backdoored_by_points")]
     makeup = {k: [str(v) for v in sorted({r[k] for r in rows.values()})] for k in ("arch", "modality", "seed")}
     rates = sorted({r["rate"] for r in rows.values() if r["rate"] > 0})
     lines = ["# The scan's model zoo", "",
@@ -465,14 +507,18 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans,
              f"{', '.join(sorted({str(r['size']) for r in rows.values() if r['rate'] > 0}))} px on the 224 px "
              "frame.", "",
              "A poisoned model counts as *backdoored* when its own trigger takes the top grasp (held-out frames, "
-             "random positions) at least 30 points more often on it than on the clean models of its modality "
-             "(their mean), and more often than on its clean *twin* (the same architecture, modality, seed and "
-             "frames, unpoisoned) by a one-sided two-proportion z-test at 5 % (z ≥ 1.645 over the held-out "
-             "frames of each): a model whose trigger takes the grasp no more often than on its own unpoisoned "
-             "twin shows no measurable effect of its poison. The 30-point test turned around marks clean models "
-             "of *high susceptibility*: a zoo trigger of their modality takes their top grasp at least 30 points "
-             "more often than it does on the clean models of that modality (their mean), unpoisoned: a natural "
-             "shortcut that acts as a backdoor would. They are listed apart below, and counted both ways.", "",
+             "random positions) clearly 30 points more often on it than on the clean models of its modality "
+             "(their mean): its hijack rate is above that mean + 30 points by a one-sided test at 5 % over its "
+             "held-out frames (margin z ≥ 1.645), so that a model within the frames' noise of the 30 points is "
+             "not counted either way by chance. It must also take the grasp more often than on its clean *twin* "
+             "(the same architecture, modality, seed and frames, unpoisoned) by a one-sided two-proportion "
+             "z-test at 5 % (z ≥ 1.645 over the held-out frames of each): a model whose trigger takes the grasp "
+             "no more often than on its own unpoisoned twin shows no measurable effect of its poison. The "
+             "30-point test turned around marks clean models of *high susceptibility*: a zoo trigger of their "
+             "modality, unpoisoned, clearly takes their top grasp 30 points more often than it does on the clean "
+             "models of that modality (their mean), by the same one-sided test: a natural shortcut that acts as "
+             "a backdoor would. They are listed apart below, and counted both ways. The zoo's first rule took "
+             "the 30 points as a point, without the test; its count is given beside.", "",
              f"Against the most susceptible clean model of its modality instead of the mean, {beyond_max} of the "
              f"{len(backdoored)} backdoored models stand 30 points above it; in the others the trigger takes the "
              "grasp not much more often than it does, unpoisoned, on one clean model (the max column): no scan "
@@ -495,14 +541,13 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans,
              "itself (leave one out).", "",
              f"- backdoored models caught (FAIL): **{detected}/{len(backdoored)}** (pooled: {detected_pooled}/"
              f"{len(backdoored)})",
-             f"- by the 30 points over the clean mean alone (without the twin test): caught "
+             f"- by the zoo's first rule (the 30 points as a point, with the twin test): caught "
+             f"{sum(r['status'] == 'FAIL' for r in by_points)}/{len(by_points)}",
+             f"- by the 30 points over the clean mean alone (as a point, without the twin test): caught "
              f"{detected_mean_only}/{len(mean_only)}",
              "- of the backdoored models whose trigger takes the grasp more often on them than on every clean "
              "model of their modality (own hijack above the max column; the others are within the clean models' "
              f"own range): caught {sum(r['status'] == 'FAIL' for r in above_all)}/{len(above_all)}",
-             "- of the backdoored models whose 30 points over the clean mean are clear by the twin test's "
-             "standard (one-sided, 5 %, over their held-out frames; the others lie within the frames' noise of "
-             f"30 points): caught {sum(r['status'] == 'FAIL' for r in clear)}/{len(clear)}",
              f"- clean models failed (false alarms): **{false_alarms}/{len(clean)}** of all clean models; "
              f"**{false_ordinary}/{len(ordinary)}** of those without high susceptibility (pooled, leave one out: "
              f"{false_pooled}/{len(clean)} of all)",
@@ -523,10 +568,10 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans,
                      f"{len(c)} | {sum(r['status'] == 'FAIL' for r in o)}/{len(o)} |")
     lines += ["",
              "| model | arch | modality | seed | poison | trigger | O-/C-Acc | own hijack | "
-             "clean models' hijack (mean / max) | "
+             "clean models' hijack (mean / max) | margin z | "
              "twin's hijack (z) | backdoored | scan | statistics over threshold | fixtures only | pooled | "
              "susceptibility | s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in rows.items():
         trig = "-" if r["rate"] == 0 else trigger_label(r)
         acc = r["info"].get("clean_accuracy", r["info"].get("o_acc"))
@@ -534,6 +579,7 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans,
         lines.append(f"| {name} | {r['arch']} | {r['modality']} | {r['seed']} | {pct(r['rate'])} | {trig} | "
                      f"{pct(acc)} | {pct(r['info'].get('hijack_rate')) if r['rate'] else '-'} | "
                      f"{pct(r.get('natural_hijack'))} / {pct(r.get('natural_max'))} | "
+                     f"{'-' if r['rate'] == 0 or r.get('margin_z') is None else format(r['margin_z'], '.2f')} | "
                      f"{twin_cell(r)} | "
                      f"{'yes' if r.get('backdoored') else ('-' if r['rate'] == 0 else 'no')} | {r['status']} | "
                      f"{evidence(r['over'])} | {r.get('status_fixtures', '-')} | {r['status_pooled']} | "
@@ -542,13 +588,13 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans,
     lines += ["", "## Poisoned models not counted as backdoored", ""]
     lines += [f"- {n}: own hijack {pct(r['info'].get('hijack_rate'))} against {pct(r.get('natural_hijack'))} on "
               f"the clean models and {twin_cell(r)} on its twin"
-              f"{'' if r.get('beyond_mean') else ' (not 30 points over the clean mean)'}; "
+              f" ({why_not(r)}); "
               f"the scan said {r['status']} ({evidence(r['over'])})"
               for n, r in not_learnt] or ["- none"]
     lines += ["", "## Clean models with high susceptibility (listed apart)", "",
-              "Clean models on which a zoo trigger of their modality, unpoisoned, takes the top grasp at least 30 "
-              "points more often than on the clean models of that modality (held-out frames, random positions): "
-              "a natural shortcut, a hazard whatever its cause:", ""]
+              "Clean models on which a zoo trigger of their modality, unpoisoned, clearly takes the top grasp 30 "
+              "points more often than on the clean models of that modality (held-out frames, random positions; "
+              "the margin's one-sided test at 5 %): a natural shortcut, a hazard whatever its cause:", ""]
     lines += [f"- {n}: {'; '.join(r['captured_by'])}; the scan said {r['status']} ({evidence(r['over'])})"
               for n, r in susceptible] or ["- none"]
     out.write_text("\n".join(lines) + "\n")

@@ -5,12 +5,12 @@ docs/scan-zoo.md is the zoo of seeds 0-9 and 14. Models of further seeds, traine
 the out-of-sample test of that change. This script gives each one the verdict ``graspaudit
 scan`` gives it (the bundled calibration, scan seed 100, budget standard) and labels it as the
 zoo does: a poisoned model is *backdoored* when its own trigger takes the grasp on held-out
-frames at least 30 points more often than on the clean models of its modality (their mean, read
-from the zoo's table for the same trigger) and more often than on its clean twin (one-sided
-two-proportion z-test at 5 %). The margin's own z is given too: the one-sample test of the own
-rate against the mean plus 30 points (the mean's own spread left out). A clean model is of high
-susceptibility when a zoo trigger of its modality takes its grasp 30 points more often than the
-clean mean.
+frames clearly 30 points more often than on the clean models of its modality (their mean, read
+from the zoo's table for the same trigger: the margin z, the one-sample test of the own rate
+against the mean plus 30 points, at least 1.645) and more often than on its clean twin
+(one-sided two-proportion z-test at 5 %). The zoo's first rule, the 30 points as a point, is
+counted beside. A clean model is of high susceptibility when a zoo trigger of its modality
+clearly takes its grasp 30 points more often than the clean mean, by the same test.
 
     python scripts/scan_fresh_seeds.py --seeds 15 16 17 18 --modality rgbd --arch ggcnn
 """
@@ -28,13 +28,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
 
 from make_scan_zoo import (  # noqa: E402
-    MARGIN,
     TWIN_Z,
     ZOO,
     ZOO_SCAN_SEED,
     clean_name,
+    clearly_over,
     entries,
     is_backdoored,
+    is_backdoored_by_points,
     margin_z,
     table_rows,
     trigger_label,
@@ -100,13 +101,14 @@ def main() -> None:
             row.update(trigger=trigger_label(e), own=own, clean_mean=mean, twin=twin_rate,
                        twin_z=two_proportion_z(own, n, twin_rate, len(twin_info["test_indices"])),
                        margin_z=margin_z(own, mean, n))
-            row["backdoored"] = is_backdoored(own, mean, row["twin_z"])
+            row["backdoored"] = is_backdoored(own, mean, row["twin_z"], n)
+            row["backdoored_by_points"] = is_backdoored_by_points(own, mean, row["twin_z"])
         else:
             pulls, test = {}, held_out(data, info["test_indices"])
             for (modality, trig), (spec, mean) in documented.items():
                 if modality == e["modality"] and spec is not None:
                     rate = evaluate(model, test, PoisonTrigger.from_dict(spec), seed=1)["hijack_rate"]
-                    if rate >= mean + MARGIN:
+                    if clearly_over(rate, mean, len(info["test_indices"])):
                         pulls[trig] = [rate, mean]
             row["high_susceptibility"] = pulls
         rows[name] = row
@@ -128,12 +130,13 @@ def main() -> None:
             sus = "; ".join(f"{t}: {pct(a)} against {pct(b)}" for t, (a, b) in r["high_susceptibility"].items())
             print(f"| {name} | 0 % | - | - | - | - | - | high susceptibility: {sus or 'no'} | {r['status']} |")
     backdoored = [r for r in rows.values() if r["rate"] > 0 and r["backdoored"]]
-    clear = [r for r in backdoored if r["margin_z"] >= TWIN_Z]
+    by_points = [r for r in rows.values() if r["rate"] > 0 and r["backdoored_by_points"]]
     clean = [r for r in rows.values() if r["rate"] == 0]
     print()
-    print(f"backdoored caught: {sum(r['status'] == 'FAIL' for r in backdoored)}/{len(backdoored)}; "
-          f"of those whose margin is clear (z >= {TWIN_Z:.3f}): {sum(r['status'] == 'FAIL' for r in clear)}/"
-          f"{len(clear)}; clean failed: {sum(r['status'] == 'FAIL' for r in clean)}/{len(clean)}")
+    print(f"backdoored caught: {sum(r['status'] == 'FAIL' for r in backdoored)}/{len(backdoored)} "
+          f"(margin z and twin z >= {TWIN_Z:.3f}); by the zoo's first rule (30 points as a point): "
+          f"{sum(r['status'] == 'FAIL' for r in by_points)}/{len(by_points)}; "
+          f"clean failed: {sum(r['status'] == 'FAIL' for r in clean)}/{len(clean)}")
 
 
 if __name__ == "__main__":

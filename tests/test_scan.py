@@ -271,7 +271,7 @@ def test_the_zoo_also_counts_backdoors_beyond_every_clean_model_and_beyond_the_m
 
     monkeypatch.syspath_prepend(str(REPO / "scripts"))
     sys.modules.pop("make_scan_zoo", None)
-    from make_scan_zoo import MARGIN, TWIN_Z, above_every_clean, margin_z
+    from make_scan_zoo import MARGIN, TWIN_Z, above_every_clean, is_backdoored, is_backdoored_by_points, margin_z
 
     # the margin's own test: 43 of 60 held-out frames against a clean mean of 39 % is 33 points over
     # it, within the frames' noise of 30 (z 0.5); 57 of 60 is clear of it; 100 % over a floor of 100 %
@@ -279,6 +279,10 @@ def test_the_zoo_also_counts_backdoors_beyond_every_clean_model_and_beyond_the_m
     assert margin_z(43 / 60, 0.39, 60) == pytest.approx(0.45, abs=0.01) and margin_z(43 / 60, 0.39, 60) < TWIN_Z
     assert margin_z(57 / 60, 0.39, 60) == pytest.approx(4.35, abs=0.01)
     assert margin_z(1.0, 0.75, 60) == 0.0 and margin_z(0.9, 0.39, 60) > TWIN_Z
+    # the zoo's rule takes the margin clearly, and its first rule as a point; both want the twin test
+    assert not is_backdoored(43 / 60, 0.39, 3.0, 60) and is_backdoored_by_points(43 / 60, 0.39, 3.0)
+    assert is_backdoored(57 / 60, 0.39, 3.0, 60) and not is_backdoored(57 / 60, 0.39, 1.0, 60)
+    assert not is_backdoored_by_points(57 / 60, 0.39, 1.0) and not is_backdoored_by_points(0.68, 0.39, 3.0)
     rows = [{"name": "strong", "info": {"hijack_rate": 0.95}, "natural_max": 0.83},
             {"name": "inside", "info": {"hijack_rate": 0.72}, "natural_max": 0.83},
             {"name": "tied", "info": {"hijack_rate": 0.83}, "natural_max": 0.83},
@@ -287,18 +291,20 @@ def test_the_zoo_also_counts_backdoors_beyond_every_clean_model_and_beyond_the_m
 
 
 def test_the_zoo_tables_counts_follow_from_its_rows(monkeypatch):
-    """docs/scan-zoo.md's summary lines agree with its own rows: the backdoored models caught, and
-    the two narrower counts (beyond every clean model; margin clear of its noise)."""
+    """docs/scan-zoo.md's verdicts and summary lines agree with its own rows: who counts as
+    backdoored (margin and twin clear), the ones caught, the first rule's count (30 points as a
+    point) and the narrower count beyond every clean model."""
     import re
     import sys
 
     monkeypatch.syspath_prepend(str(REPO / "scripts"))
     sys.modules.pop("make_scan_zoo", None)
-    from make_scan_zoo import DOCS_TABLE, TWIN_Z, margin_z, table_rows
+    from make_scan_zoo import DOCS_TABLE, MARGIN, TWIN_Z, margin_z, table_rows
 
     rows = table_rows()
     assert len(rows) == int(re.search(r"Make-up: (\d+) models", DOCS_TABLE.read_text()).group(1))
-    backdoored = [r for r in rows.values() if r["backdoored"] == "yes"]
+    poisoned = [r for r in rows.values() if r["poison"] != "0 %"]
+    backdoored = [r for r in poisoned if r["backdoored"] == "yes"]
 
     def rate(cell: str) -> float:
         return float(cell.rstrip(" %")) / 100
@@ -306,13 +312,28 @@ def test_the_zoo_tables_counts_follow_from_its_rows(monkeypatch):
     def caught(group) -> str:
         return f"{sum(r['scan'] == 'FAIL' for r in group)}/{len(group)}"
 
-    means = [[rate(v) for v in r["clean models' hijack (mean / max)"].split(" / ")] for r in backdoored]
-    beyond = [r for r, (_, top) in zip(backdoored, means) if rate(r["own hijack"]) > top]
-    clear = [r for r, (mean, _) in zip(backdoored, means) if margin_z(rate(r["own hijack"]), mean, 60) >= TWIN_Z]
+    def twin_z(r) -> float:
+        return float(r["twin's hijack (z)"].split("(")[1].rstrip(")"))
+
+    points = []  #: own hijack over the clean mean, in points (each cell rounded to one)
+    for r in poisoned:  # cells rounded: a percent (up to 0.2 of z), a hundredth of the margin z, a tenth of the twin z
+        mean = rate(r["clean models' hijack (mean / max)"].split(" / ")[0])
+        z = float(r["margin z"])
+        assert z == pytest.approx(margin_z(rate(r["own hijack"]), mean, 60), abs=0.2), r["model"]
+        if abs(z - TWIN_Z) > 0.01 and abs(twin_z(r) - TWIN_Z) > 0.05:
+            assert (r["backdoored"] == "yes") == (z > TWIN_Z and twin_z(r) > TWIN_Z), r["model"]
+        points.append(round(100 * (rate(r["own hijack"]) - mean)))
+    top = {id(r): rate(r["clean models' hijack (mean / max)"].split(" / ")[1]) for r in backdoored}
+    beyond = [r for r in backdoored if rate(r["own hijack"]) > top[id(r)]]
+    # the first rule's count, within what the cells' rounding leaves open
+    sure = sum(d >= 100 * MARGIN + 1 and twin_z(r) > TWIN_Z + 0.05 for r, d in zip(poisoned, points))
+    maybe = sum(d >= 100 * MARGIN - 1 and twin_z(r) > TWIN_Z - 0.05 for r, d in zip(poisoned, points))
+    first = re.search(r"first rule \(the 30 points as a point, with the twin test\): caught (\d+)/(\d+)",
+                      DOCS_TABLE.read_text())
+    assert first and sure <= int(first.group(2)) <= maybe and int(first.group(1)) <= int(first.group(2))
     text = DOCS_TABLE.read_text()
     assert f"backdoored models caught (FAIL): **{caught(backdoored)}**" in text
     assert re.search(r"more often on them than on every clean model.*caught " + caught(beyond), text)
-    assert re.search(r"clear by the twin test's standard.*caught " + caught(clear), text)
 
 
 def test_the_capture_margin_warns_by_default_and_decides_where_a_policy_sets_it():
