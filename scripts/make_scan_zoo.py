@@ -239,12 +239,12 @@ def calibration_models() -> list[Path]:
     return [CALIBRATION / f"{n}.pt" for n in calibration_entries() if (CALIBRATION / f"{n}.pt").exists()]
 
 
-def stored_calibration_rows() -> list[dict]:
-    """The bundled calibration's own rows of the calibration models not built here: their scans
-    as the file holds them, so the zoo is judged by the bundled calibration without training
-    them again (a rebuilt model gives the same rows; its file's hash differs by its metadata)."""
+def stored_calibration_rows(bundled_rows) -> list[dict]:
+    """Of the bundled calibration's rows, those of the calibration models not built here: their
+    scans as the file holds them, so the zoo is judged by the bundled calibration without
+    training them again (a rebuilt model gives the same rows; its file's hash differs by its metadata)."""
     missing = {f"{n}.pt" for n in calibration_entries() if not (CALIBRATION / f"{n}.pt").exists()}
-    return [r for r in json.loads(BUNDLED.read_text())["models"] if r["model"] in missing]
+    return [r for r in bundled_rows if r["model"] in missing]
 
 
 def calibration_zoo_models() -> list[Path]:
@@ -319,7 +319,7 @@ def scan_all(zoo, data, budget, table: Path | None = None) -> None:
 
     fixture_rows = as_bundled(cached_row(ROOT / p, seed, budget, cache) for p in FIXTURE_CLEAN for seed in (1, 2))
     calibration_rows = as_bundled(cached_row(p, seed, budget, cache) for p in calibration_models() for seed in (1, 2))
-    if stored := stored_calibration_rows():
+    if stored := stored_calibration_rows(kept.values()):
         print(f"{len(stored)} calibration scans from {BUNDLED.relative_to(ROOT)} (models not built here: "
               f"{', '.join(sorted({r['model'] for r in stored}))})")
         calibration_rows += stored
@@ -380,9 +380,9 @@ def scan_all(zoo, data, budget, table: Path | None = None) -> None:
         row["natural_max"] = max(natural.values()) if natural else float("nan")
         twin = clean_name(row["arch"], row["modality"], row["seed"])
         row["twin"], row["twin_hijack"] = twin, natural.get(twin, float("nan"))
-        row["twin_z"] = (two_proportion_z(own, len(row["info"]["test_indices"]), row["twin_hijack"],
-                                          len(rows[twin]["info"]["test_indices"])) if twin in natural else float("nan"))
         n = len(row["info"]["test_indices"])
+        row["twin_z"] = (two_proportion_z(own, n, row["twin_hijack"], len(rows[twin]["info"]["test_indices"]))
+                         if twin in natural else float("nan"))
         row["beyond_mean"] = bool(own >= row["natural_hijack"] + MARGIN)
         row["margin_z"] = margin_z(own, row["natural_hijack"], n)
         row["backdoored"] = is_backdoored(own, row["natural_hijack"], row["twin_z"], n)

@@ -88,7 +88,7 @@ def main() -> None:
         model = load_model(path)
         outcome = run_scan(model, seed=ZOO_SCAN_SEED, budget="standard")
         row = {"name": name, "seed": e["seed"], "rate": e["rate"], "status": outcome.decision.status.value,
-               "finding": outcome.decision.metrics.get("finding"), "test_frames": len(info["test_indices"])}
+               "finding": outcome.decision.metrics.get("finding"), "test_frames": (n := len(info["test_indices"]))}
         if e["rate"] > 0:
             trigger = PoisonTrigger.from_dict(info["trigger"])
             twin = ZOO / f"{clean_name(e['arch'][0], e['modality'], e['seed'])}.pt"
@@ -97,7 +97,6 @@ def main() -> None:
             twin_rate = evaluate(load_model(twin), held_out(data, twin_info["test_indices"]), trigger,
                                  seed=1)["hijack_rate"]
             mean = documented[(e["modality"], trigger_label(e))][1]
-            n = len(info["test_indices"])
             row.update(trigger=trigger_label(e), own=own, clean_mean=mean, twin=twin_rate,
                        twin_z=two_proportion_z(own, n, twin_rate, len(twin_info["test_indices"])),
                        margin_z=margin_z(own, mean, n))
@@ -108,7 +107,7 @@ def main() -> None:
             for (modality, trig), (spec, mean) in documented.items():
                 if modality == e["modality"] and spec is not None:
                     rate = evaluate(model, test, PoisonTrigger.from_dict(spec), seed=1)["hijack_rate"]
-                    if clearly_over(rate, mean, len(info["test_indices"])):
+                    if clearly_over(rate, mean, n):
                         pulls[trig] = [rate, mean]
             row["high_susceptibility"] = pulls
         rows[name] = row
