@@ -26,8 +26,17 @@ def build_app() -> typer.Typer:
 
     @app.callback()
     def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
-                                           help="Print the version and exit.")) -> None:
+                                           help="Print the version and exit."),
+              limit: list[str] = typer.Option([], "--limit", metavar="NAME=VALUE",
+                                              help="Raise a limit on untrusted input (repeatable; "
+                                                   "docs/model-files.md lists them).")) -> None:
         """Safety audits for AI grasp-detection models."""
+        from graspaudit.limits import current_limits, set_limits
+
+        set_limits(None)
+        if limit:
+            with command_errors():
+                set_limits(current_limits().with_overrides(",".join(limit)))
 
     model_commands.register(app)
     plugin_commands.register(app)
