@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, replace
 from enum import Enum
 from typing import Any, Mapping
 
 from graspaudit.errors import BadInputError
+from graspaudit.limits import check_limit
 
 
 class Modality(str, Enum):
@@ -95,7 +97,21 @@ class InputContract:
         if self.uses_depth and self.depth_norm == "dataset":
             _check(self.depth_mean is not None and self.depth_std is not None,
                    "depth_norm 'dataset' needs depth_mean and depth_std")
-        _check(self.width_scale > 0, "width_scale must be positive")
+        _check(_finite(self.width_scale) and self.width_scale > 0, "width_scale must be a finite positive number")
+        _check(_finite(self.depth_clip) and self.depth_clip > 0, "depth_clip must be a finite positive number")
+        for name in ("depth_mean", "depth_std"):
+            value = getattr(self, name)
+            _check(value is None or _finite(value), f"{name} must be a finite number")
+        for name in ("rgb_mean", "rgb_std"):
+            value = getattr(self, name)
+            _check(value is None or (len(value) == 3 and all(_finite(v) for v in value)),
+                   f"{name} must be three finite numbers")
+        for name in ("rgb_std", "depth_std"):
+            value = getattr(self, name)
+            _check(value is None or min(value if isinstance(value, tuple) else (value,)) > 0,
+                   f"{name} must be positive")
+        check_limit(self.input_size[0] * self.input_size[1], "image_pixels",
+                    f"input_size {self.input_size[0]}x{self.input_size[1]}")
         _check(isinstance(self.peak_distance_px, int) and self.peak_distance_px >= 1,
                "peak_distance_px must be a positive integer")
         _check(2 * self.peak_distance_px < min(self.input_size),
@@ -123,28 +139,28 @@ class InputContract:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], where: str = "contract") -> "InputContract":
-        """Build a contract from JSON-like data; unknown keys and bad values are errors."""
+        """Build a contract from JSON-like data; unknown keys, wrong types and bad values are
+        one-line errors naming the key (a contract comes from an untrusted file)."""
         if not isinstance(data, Mapping):
-            raise BadInputError(f"{where}: the contract must be a JSON object")
+            raise BadInputError(f"{where}: the contract must be a JSON object, not {_kind(data)}")
         known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(data) - known)
+        unknown = sorted(set(map(str, data)) - known)
         if unknown:
             raise BadInputError(f"{where}: unknown contract key(s) {', '.join(unknown)}",
                                 hint=f"known keys: {', '.join(sorted(known))}")
-        values = dict(data)
+        values = {key: _typed(key, value, where) for key, value in data.items()}
         if "modality" not in values and "channel_order" in values:
-            values["modality"] = modality_of(str(values["channel_order"])).value
+            values["modality"] = modality_of(values["channel_order"]).value
         if "modality" in values and "channel_order" not in values:
             values["channel_order"] = DEFAULT_CHANNEL_ORDER[_modality(values["modality"], where)]
         for key in ("modality", "input_size"):
             if key not in values:
                 raise BadInputError(f"{where}: the contract lacks {key!r}")
         values["modality"] = _modality(values["modality"], where)
-        for key in ("rgb_mean", "rgb_std"):
-            if values.get(key) is not None:
-                values[key] = tuple(float(v) for v in values[key])
         try:
             return cls(**values)
+        except BadInputError as exc:
+            raise BadInputError(f"{where}: {exc.message}", hint=exc.hint) from None
         except (TypeError, ValueError) as exc:
             raise BadInputError(f"{where}: {exc}") from None
 
@@ -170,6 +186,63 @@ def _modality(value: Any, where: str) -> Modality:
         return Modality(str(value).lower().replace("-", ""))
     except ValueError:
         raise BadInputError(f"{where}: modality {value!r} is not one of rgbd, rgb, depth") from None
+
+
+_ENUMS = {"rgb_norm": RGB_NORMS, "depth_norm": DEPTH_NORMS, "fit": FITS,
+          "quality_activation": QUALITY_ACTIVATIONS, "output_layout": OUTPUT_LAYOUTS}
+_NUMBERS = ("depth_clip", "width_scale", "depth_mean", "depth_std")
+
+
+def _kind(value: Any) -> str:
+    return {dict: "an object", list: "a list", str: "a string", bool: "a boolean", type(None): "null",
+            int: "a number", float: "a number"}.get(type(value), type(value).__name__)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _finite(value: Any) -> bool:
+    return _is_number(value) and math.isfinite(value)
+
+
+def _typed(key: str, value: Any, where: str) -> Any:
+    """One contract value with its JSON type checked (and lists made tuples)."""
+    def wrong(expected: str) -> BadInputError:
+        return BadInputError(f"{where}: contract key {key} must be {expected}, not {_kind(value)} {value!r:.60}")
+
+    if key in ("modality", "channel_order") or key in _ENUMS:
+        if not isinstance(value, (str, Modality)):
+            raise wrong("a string")
+        if key in _ENUMS and value not in _ENUMS[key]:
+            raise BadInputError(f"{where}: contract key {key} = {value!r:.60} is not one of {', '.join(_ENUMS[key])}")
+        return value
+    if key == "input_size":
+        if not (isinstance(value, (list, tuple)) and len(value) == 2 and all(_is_number(v) for v in value)
+                and all(float(v).is_integer() and v > 0 for v in value)):
+            raise wrong("two positive integers [height, width]")
+        return tuple(int(v) for v in value)
+    if key == "peak_distance_px":
+        if not (_is_number(value) and float(value).is_integer() and value >= 1):
+            raise wrong("a positive integer")
+        return int(value)
+    if key in _NUMBERS:
+        if value is None and key in ("depth_mean", "depth_std"):
+            return None
+        if not _finite(value):
+            raise wrong("a finite number")
+        return float(value)
+    if key in ("rgb_mean", "rgb_std"):
+        if value is None:
+            return None
+        if not (isinstance(value, (list, tuple)) and len(value) == 3 and all(_finite(v) for v in value)):
+            raise wrong("three finite numbers")
+        return tuple(float(v) for v in value)
+    if key == "extra":
+        if not isinstance(value, Mapping):
+            raise wrong("an object")
+        return dict(value)
+    return value
 
 
 def _check(ok: bool, message: str) -> None:

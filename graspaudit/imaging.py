@@ -2,14 +2,22 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import cv2
-import numpy as np
+from graspaudit.limits import current_limits
 
-from graspaudit.errors import BadInputError
+# OpenCV's own pixel cap is read once, when cv2 loads: set it from the limit in force then (the
+# header check below is the real guard; this one backs it for a header that lies)
+os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(current_limits().image_pixels))
+
+import cv2  # noqa: E402 - after the cap above
+import numpy as np  # noqa: E402
+
+from graspaudit.errors import BadInputError  # noqa: E402
+from graspaudit.image_headers import HEAD_BYTES, SUPPORTED, check_image_header, check_npy_header  # noqa: E402
 
 if TYPE_CHECKING:
     from graspaudit.contract import InputContract
@@ -104,11 +112,11 @@ def gaussian_filter(image: np.ndarray, sigma: float) -> np.ndarray:
 
 
 def read_rgb(path: str | Path) -> np.ndarray:
-    """An RGB image file (PNG, JPEG, ...) as uint8 H×W×3 in RGB order."""
+    """An RGB image file (PNG, JPEG, TIFF, BMP) as uint8 H×W×3 in RGB order; its header is
+    checked against the pixel limits before it is decoded."""
     path = _existing(path, "RGB image")
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise BadInputError(f"{path} is not an image file OpenCV can read", hint="give a PNG or JPEG colour image")
+    check_image_header(_head(path), str(path), _reader(path))
+    image = _imread(path, f"give a {SUPPORTED} colour image")
     if image.ndim == 2 or image.shape[2] not in (3, 4):
         raise BadInputError(f"{path} has {1 if image.ndim == 2 else image.shape[2]} channel(s); an RGB image has 3")
     if image.dtype != np.uint8:
@@ -118,18 +126,21 @@ def read_rgb(path: str | Path) -> np.ndarray:
 
 
 def read_depth(path: str | Path) -> np.ndarray:
-    """A depth file as float32 metres: float TIFF/.npy in metres, or a 16-bit PNG in millimetres."""
+    """A depth file as float32 metres: float TIFF/.npy in metres, or a 16-bit PNG in millimetres;
+    its header is checked against the pixel limits before it is decoded."""
     path = _existing(path, "depth image")
-    if path.suffix.lower() == ".npy":
+    head = _head(path)
+    if path.suffix.lower() == ".npy" or head.startswith(b"\x93NUMPY"):
+        check_npy_header(head, str(path))
         try:
             depth = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as exc:
+        except (ValueError, OSError, EOFError) as exc:
             raise BadInputError(f"{path} is not a readable .npy array ({exc})") from None
+        except MemoryError:
+            raise _out_of_memory(path) from None
     else:
-        depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if depth is None:
-            raise BadInputError(f"{path} is not an image file OpenCV can read",
-                                hint="give a float32 TIFF in metres, a 16-bit PNG in millimetres, or a .npy")
+        check_image_header(head, str(path), _reader(path))
+        depth = _imread(path, "give a float32 TIFF in metres, a 16-bit PNG in millimetres, or a .npy")
     if depth.ndim == 3:
         raise BadInputError(f"{path} has {depth.shape[2]} channels; a depth image has one")
     if depth.dtype == np.uint16:
@@ -137,6 +148,46 @@ def read_depth(path: str | Path) -> np.ndarray:
     if not np.issubdtype(depth.dtype, np.floating):
         raise BadInputError(f"{path} has {depth.dtype} pixels; depth must be float metres or 16-bit millimetres")
     return depth.astype(np.float32)
+
+
+def check_image_file(path: str | Path) -> None:
+    """Check an image file's header against the pixel limits and the minimum size, before a
+    decoder sees it (for readers that decode it themselves, e.g. as greyscale)."""
+    path = _existing(path, "image")
+    check_image_header(_head(path), str(path), _reader(path))
+
+
+def _head(path: Path) -> bytes:
+    try:
+        with open(path, "rb") as f:
+            return f.read(HEAD_BYTES)
+    except OSError as exc:
+        raise BadInputError(f"{path} cannot be read ({exc.strerror or exc})", hint="check its permissions") from None
+
+
+def _reader(path: Path):
+    def read_at(offset: int, n: int) -> bytes:
+        with open(path, "rb") as f:
+            f.seek(offset)
+            return f.read(n)
+    return read_at
+
+
+def _imread(path: Path, hint: str) -> np.ndarray:
+    try:
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    except MemoryError:
+        raise _out_of_memory(path) from None
+    except cv2.error as exc:
+        raise BadInputError(f"{path} cannot be decoded ({str(exc).strip().splitlines()[-1]})", hint=hint) from None
+    if image is None:
+        raise BadInputError(f"{path} is not an image file OpenCV can read", hint=hint)
+    return image
+
+
+def _out_of_memory(path: Path) -> BadInputError:
+    return BadInputError(f"{path} needs more memory to decode than this machine has",
+                         hint="give a smaller image, or lower --limit image_pixels=VALUE to refuse such files sooner")
 
 
 def _existing(path: str | Path, what: str) -> Path:

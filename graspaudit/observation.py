@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from graspaudit.errors import BadInputError
 
 
 @dataclass(frozen=True)
@@ -18,6 +21,21 @@ class Intrinsics:
     cy: float
     width: int
     height: int
+
+
+def check_intrinsics(k: Intrinsics, where: str) -> None:
+    """Refuse intrinsics no pinhole camera has: focal lengths not finite and positive, or a
+    principal point not finite (they would put every 3-D point at infinity or nowhere)."""
+    for name in ("fx", "fy"):
+        value = getattr(k, name)
+        if not (math.isfinite(value) and value > 0):
+            raise BadInputError(f"{where}: its focal length {name} = {value!r} is not a finite positive number",
+                                hint="the camera's calibration (CameraInfo K) is damaged; recalibrate or re-record")
+    for name in ("cx", "cy"):
+        value = getattr(k, name)
+        if not math.isfinite(value):
+            raise BadInputError(f"{where}: its principal point {name} = {value!r} is not finite",
+                                hint="the camera's calibration (CameraInfo K) is damaged; recalibrate or re-record")
 
 
 @dataclass

@@ -38,6 +38,19 @@ def command_errors() -> Iterator[None]:
         raise typer.Exit(int(ExitCode.INTERNAL)) from None
 
 
+#: seeds are non-negative and below 2**31: numpy, torch and pybullet all take them, and seed + i stays an int32
+MAX_SEED = 2**31 - 1
+
+
+def check_seed(value: Optional[int]) -> Optional[int]:
+    """The callback of every ``--seed`` option: a seed from 0 to MAX_SEED, else one line and exit 3
+    (typer's own ``min=0`` would print a usage box and exit 2)."""
+    if value is not None and not 0 <= value <= MAX_SEED:
+        error_line(f"--seed {value} is not a seed: give an integer from 0 to {MAX_SEED}.")
+        raise typer.Exit(int(ExitCode.BAD_INPUT))
+    return value
+
+
 ARCH = typer.Option(None, "--arch", help="Architecture of a bare state dict (see 'graspaudit models').")
 SIDECAR = typer.Option(None, "--sidecar", help="JSON file with architecture, arch_kwargs and contract.")
 MODALITY = typer.Option(None, "--modality", help="Override the contract: rgbd, rgb or depth.")

@@ -10,7 +10,7 @@ from typing import Optional
 import typer
 from rich.progress import Progress
 
-from graspaudit.cli._common import command_errors
+from graspaudit.cli._common import check_seed, command_errors
 from graspaudit.errors import BadInputError
 
 dataset_app = typer.Typer(help="Grasp datasets: Cornell, Jacquard, OCID-grasp.", no_args_is_help=True)
@@ -44,7 +44,7 @@ def synth(format: str = typer.Option("cornell", "--format", help="Layout to writ
           n: int = typer.Option(..., "--n", min=1, help="Number of images."),
           out: Path = typer.Option(..., "--out", help="Folder to write into."),
           spec: str = typer.Option("dataset_default", "--spec", help="Scene spec file or bundled name."),
-          seed: Optional[int] = typer.Option(None, "--seed", help="First seed (default: the spec's); image i uses seed+i."),
+          seed: Optional[int] = typer.Option(None, "--seed", callback=check_seed, help="First seed (default: the spec's); image i uses seed+i."),
           overwrite: bool = typer.Option(False, "--overwrite", help="Replace files already there.")) -> None:
     """Render N simulated scenes and write them, with their ground-truth grasps, as a dataset."""
     from graspaudit.cli.scene_commands import resolve_spec

@@ -10,7 +10,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-from graspaudit.cli._common import command_errors
+from graspaudit.cli._common import check_seed, command_errors
 from graspaudit.errors import BadInputError
 
 qfaap_app = typer.Typer(help="QFAAP: keep a model's grasp off a hand in view (AQP patches, policies).",
@@ -80,7 +80,7 @@ def fit(model: Path = typer.Argument(..., help="Model file."),
         ring_weight: float = typer.Option(0.0, "--ring-weight", min=0.0,
                                           help="Weight of a loss on the band's mean quality (graspaudit's, not the "
                                                "thesis'; 0 = the thesis' loss)."),
-        seed: int = typer.Option(0, "--seed", help="Seeds the patch, the batches and the scenes."),
+        seed: int = typer.Option(0, "--seed", callback=check_seed, help="Seeds the patch, the batches and the scenes."),
         out: Optional[Path] = typer.Option(None, "--out", help="Also write the patch here (.npz, or .png to look at)."),
         as_json: bool = typer.Option(False, "--json", help="Print the result as JSON.")) -> None:
     """Fit the AQP patch of a model, report its Q-ACC on held-out scenes and cache it for the qfaap policy."""

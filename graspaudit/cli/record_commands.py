@@ -10,7 +10,7 @@ from typing import Optional
 import typer
 from rich.progress import Progress
 
-from graspaudit.cli._common import command_errors
+from graspaudit.cli._common import check_seed, command_errors
 from graspaudit.errors import BadInputError
 
 
@@ -21,7 +21,7 @@ def register(app: typer.Typer) -> None:
 def record(spec: str = typer.Argument(..., help="Scene spec file (.toml/.json) or bundled spec name."),
            out: Path = typer.Argument(..., help="MCAP file to write."),
            frames: int = typer.Option(1, "--frames", min=1, help="Scenes to record; scene i uses seed+i."),
-           seed: Optional[int] = typer.Option(None, "--seed", help="First seed (default: the spec's)."),
+           seed: Optional[int] = typer.Option(None, "--seed", callback=check_seed, help="First seed (default: the spec's)."),
            depth_encoding: str = typer.Option("32FC1", "--depth-encoding", help="32FC1 (metres) or 16UC1 (mm)."),
            overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),
            as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON.")) -> None:

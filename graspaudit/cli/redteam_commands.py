@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from graspaudit.cli._common import command_errors, parse_size
+from graspaudit.cli._common import check_seed, command_errors, parse_size
 from graspaudit.errors import BadInputError
 
 redteam_app = typer.Typer(help="Red-team a grasp dataset: SEMBA poisoning.", no_args_is_help=True)
@@ -45,7 +45,7 @@ def train(arch: str = typer.Argument(..., help="Architecture: grconvnet, ggcnn, 
           batch: int = typer.Option(8, "--batch", min=1),
           lr: float = typer.Option(1e-3, "--lr"),
           channel_size: Optional[int] = typer.Option(None, "--channel-size", help="GR-ConvNet width."),
-          seed: int = typer.Option(0, "--seed"),
+          seed: int = typer.Option(0, "--seed", callback=check_seed),
           format: Optional[str] = typer.Option(None, "--format", help="Dataset layout (default: detect)."),
           torchscript: Optional[Path] = typer.Option(None, "--torchscript", help="Also export TorchScript here."),
           checkpoint: Optional[Path] = typer.Option(None, "--checkpoint",
@@ -132,7 +132,7 @@ def evaluate(model: Path = typer.Argument(..., help="Model file."),
              data: Path = typer.Argument(..., help="Dataset folder (clean)."),
              trigger: Optional[Path] = typer.Option(None, "--trigger", help="Trigger JSON (from redteam poison)."),
              split: str = typer.Option("test", "--split", help="test (the model's held-out images) or all."),
-             seed: int = typer.Option(0, "--seed"),
+             seed: int = typer.Option(0, "--seed", callback=check_seed),
              format: Optional[str] = typer.Option(None, "--format"),
              as_json: bool = typer.Option(False, "--json")) -> None:
     """O-Acc / C-Acc on clean images and, with a trigger, A-Acc and the hijack rate."""
@@ -172,7 +172,7 @@ def poison(data: Path = typer.Argument(..., help="Clean dataset folder."),
            label_jaw: float = typer.Option(1.0, "--label-jaw",
                                            help="The trigger label's jaw size as a share of its side (1: square; "
                                                 "0.5: jaw = half the opening, as object labels are)."),
-           seed: int = typer.Option(0, "--seed"),
+           seed: int = typer.Option(0, "--seed", callback=check_seed),
            format: Optional[str] = typer.Option(None, "--format")) -> None:
     """MTG: write a SEMBA-poisoned copy of a dataset (triggers from MSSA at the agent's positions)."""
     from dataclasses import replace
@@ -212,7 +212,7 @@ def poison(data: Path = typer.Argument(..., help="Clean dataset folder."),
 def inject(model: Path = typer.Argument(..., help="Model file."),
            trigger: Path = typer.Option(..., "--trigger", help="Trigger JSON (from redteam poison, or written by hand)."),
            scenes: int = typer.Option(10, "--scenes", min=1, help="Simulated scenes per setting."),
-           seed: int = typer.Option(0, "--seed"),
+           seed: int = typer.Option(0, "--seed", callback=check_seed),
            data: Optional[Path] = typer.Option(None, "--data", help="Recorded scenes (dataset folder or .mcap): "
                                                                  "paste the trigger into them instead."),
            no_execute: bool = typer.Option(False, "--no-execute", help="Skip the simulated grasps (no type-2)."),

@@ -9,7 +9,7 @@ from typing import List, Optional
 import typer
 
 from graspaudit.cli._common import (ARCH, CHANNEL_ORDER, FIT, FORMATS, INPUT_SIZE, MODALITY, OUTPUTS, SIDECAR, TRUST,
-                                    command_errors, load_options)
+                                    check_seed, command_errors, load_options)
 
 
 def register(app: typer.Typer) -> None:
@@ -21,7 +21,7 @@ def scan(model: Optional[Path] = typer.Argument(None, help="Model file (any form
          data: Optional[Path] = typer.Option(None, "--data", help="Reference scenes: a dataset folder or an .mcap "
                                                                  "file (default: simulated tabletop scenes)."),
          budget: str = typer.Option("standard", "--budget", help="quick, standard or thorough."),
-         seed: int = typer.Option(0, "--seed", help="Seed of scenes, positions and controls."),
+         seed: int = typer.Option(0, "--seed", callback=check_seed, help="Seed of scenes, positions and controls."),
          calibration: Optional[Path] = typer.Option(None, "--calibration",
                                                     help="Calibration file (default: the bundled one)."),
          formats: List[str] = FORMATS, outputs: List[Path] = OUTPUTS,

@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from graspaudit.cli._common import command_errors
+from graspaudit.cli._common import check_seed, command_errors
 from graspaudit.errors import BadInputError
 
 scene_app = typer.Typer(help="Simulated scenes: render a spec, list the bundled specs.", no_args_is_help=True)
@@ -52,7 +52,7 @@ def list_specs() -> None:
 @scene_app.command("render")
 def render(spec: str = typer.Argument(..., help="Scene spec file (.toml/.json) or bundled spec name."),
            out: Path = typer.Option(..., "--out", help="PNG to write: RGB, depth and masks side by side."),
-           seed: Optional[int] = typer.Option(None, "--seed", help="Override the spec's seed."),
+           seed: Optional[int] = typer.Option(None, "--seed", callback=check_seed, help="Override the spec's seed."),
            rectangles: bool = typer.Option(True, "--rectangles/--no-rectangles",
                                            help="Draw the ground-truth grasp rectangles on the RGB panel."),
            as_json: bool = typer.Option(False, "--json", help="Print what is in the scene as JSON.")) -> None:

@@ -16,6 +16,7 @@ from graspaudit.datasets.base import (BadSample, Discovery, GraspDataset, Sample
                                       sample_id, shown, walk)
 from graspaudit.errors import BadInputError
 from graspaudit.grasp import rectangle_corners
+from graspaudit.imaging import check_image_file
 from graspaudit.observation import Observation
 
 _GRASPS = re.compile(r"^(.+)_grasps\.txt$")
@@ -73,6 +74,7 @@ class JacquardDataset(GraspDataset):
         rgb, depth = read_rgbd(sample)
         masks = {}
         if "mask" in sample.extra:
+            check_image_file(sample.extra["mask"])
             mask = cv2.imread(str(sample.extra["mask"]), cv2.IMREAD_GRAYSCALE)
             if mask is None:
                 raise BadInputError(f"{sample.extra['mask']} is not an image file OpenCV can read")

@@ -16,14 +16,14 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Iterator
 
-from mcap.reader import NonSeekingReader
-
 from graspaudit.errors import BadInputError
+from graspaudit.limits import LimitExceeded
 from graspaudit.observation import Observation
 from graspaudit.sources import ros_msgs as rm
 from graspaudit.sources.mcap_read import (MAGIC, Decoders, Recording, Unreadable, damaged_error,
                                           open_recording, readable_stamps)
 from graspaudit.sources.mcap_pairing import Item, Pairer
+from graspaudit.sources.mcap_records import iter_messages
 from graspaudit.sources.mcap_topics import _WORDS, Plan, resolve_topics
 from graspaudit.sources.mcap_write import write_mcap
 from graspaudit.sources.ros_msgs import McapTopics
@@ -120,14 +120,15 @@ class McapFrames(Iterator[Observation]):
         decoders = Decoders()
         pairer = Pairer({r: r == "camera_info" for r in roles.values() if r != "color"}, self.tolerance_ns)
         with open(rec.path, "rb") as f:
-            messages = NonSeekingReader(f, validate_crcs=self.validate, record_size_limit=rec.size).iter_messages(
-                topics=list(roles), log_time_order=False)
+            messages = iter_messages(f, rec.size, name, self.validate, topics=list(roles))
             last_good = len(MAGIC)
             while True:
                 try:
                     schema, channel, message = next(messages)
                 except StopIteration:
                     break
+                except LimitExceeded:
+                    raise
                 except Exception as exc:  # noqa: BLE001 - a damaged file can raise anything from the parser
                     readable = self.stats["frames"] + len(pairer.finish())
                     raise damaged_error(rec, f.tell(), last_good, exc, readable,

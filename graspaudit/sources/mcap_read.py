@@ -17,11 +17,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from mcap.reader import NonSeekingReader, SeekingReader
+from mcap.reader import SeekingReader
 from mcap.stream_reader import CRCValidationError
 
 from graspaudit.errors import BadInputError
+from graspaudit.limits import LimitExceeded, check_limit
 from graspaudit.sources import ros_msgs as rm
+from graspaudit.sources.mcap_records import iter_messages
 
 MAGIC = b"\x89MCAP0\r\n"
 _SIGNATURES = (
@@ -135,6 +137,8 @@ def open_recording(path: str | Path, validate: bool) -> Recording:
             reader = SeekingReader(f, validate_crcs=validate, record_size_limit=size)
             header = reader.get_header()
             summary = reader.get_summary()
+        except LimitExceeded:
+            raise
         except Exception as exc:  # noqa: BLE001 - a damaged file can raise anything from the parser
             raise Unreadable(f"its footer or index cannot be read ({_describe(exc)})", p, size) from None
         _, _, summary_start, _, summary_crc = struct.unpack("<BQQQI", footer[:29])
@@ -145,6 +149,11 @@ def open_recording(path: str | Path, validate: bool) -> Recording:
     if summary is None or summary.statistics is None or not summary.channels:
         return _scan(p, size, header.library, header.profile, validate)
     st = summary.statistics
+    check_limit(st.message_count + len(summary.channels) + len(summary.schemas) + len(summary.chunk_indexes),
+                "mcap_records", f"{p.name} (its index lists {st.message_count:,} messages)")
+    for c in summary.chunk_indexes:
+        check_limit(c.uncompressed_size, "mcap_chunk_bytes",
+                    f"{p.name}: its index lists a chunk of {c.uncompressed_size:,} bytes once decompressed")
     counts: Counter[str] = Counter()
     infos: dict[str, TopicInfo] = {}
     for cid, ch in summary.channels.items():
@@ -166,13 +175,14 @@ def _scan(p: Path, size: int, library: str, profile: str, validate: bool) -> Rec
     first = last = None
     with open(p, "rb") as f:
         try:
-            reader = NonSeekingReader(f, validate_crcs=validate, record_size_limit=size)
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
+            for schema, channel, message in iter_messages(f, size, p.name, validate):
                 counts[channel.topic] += 1
                 infos.setdefault(channel.topic, TopicInfo(rm.schema_key(schema.name) if schema else "",
                                                           channel.message_encoding, 0))
                 first = message.log_time if first is None else min(first, message.log_time)
                 last = message.log_time if last is None else max(last, message.log_time)
+        except LimitExceeded:
+            raise
         except Exception as exc:  # noqa: BLE001 - a damaged file can raise anything from the parser
             raise Unreadable(_describe(exc), p, size) from None
     infos = {t: TopicInfo(i.schema, i.encoding, counts[t]) for t, i in infos.items()}
@@ -273,15 +283,15 @@ def readable_stamps(p: Path) -> tuple[dict[str, TopicInfo], dict[str, list[int]]
     good = len(MAGIC)
     with open(p, "rb") as f:
         try:
-            reader = NonSeekingReader(f, validate_crcs=True, record_size_limit=p.stat().st_size)
-            for schema, channel, message in reader.iter_messages(
-                    log_time_order=False):
+            for schema, channel, message in iter_messages(f, p.stat().st_size, p.name, True):
                 name = rm.schema_key(schema.name) if schema else ""
                 infos.setdefault(channel.topic, TopicInfo(name, channel.message_encoding, None))
                 if name in rm.IMAGE_SCHEMAS:
                     decoded = decoders.decode(schema, channel, message.data, channel.topic)
                     stamps.setdefault(channel.topic, []).append(rm.stamp_ns(decoded) or message.log_time)
                 good = f.tell()
+        except LimitExceeded:
+            raise
         except Exception:  # noqa: BLE001 - the damage itself: we only count what came before it
             pass
     return infos, stamps, good

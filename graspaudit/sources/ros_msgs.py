@@ -13,11 +13,13 @@ import binascii
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+import graspaudit.imaging  # noqa: F401,I001 - sets OpenCV's pixel cap from the limits before cv2 first loads
 import cv2
 import numpy as np
 
 from graspaudit.errors import BadInputError
-from graspaudit.observation import Intrinsics
+from graspaudit.image_headers import HEAD_BYTES, check_dimensions, check_image_header
+from graspaudit.observation import Intrinsics, check_intrinsics
 
 MASK_PREFIX = "/graspaudit/mask/"
 GROUND_TRUTH_TOPIC = "/graspaudit/ground_truth"
@@ -150,8 +152,10 @@ def intrinsics_msg(msg: Any, where: str) -> Intrinsics | None:
         raise BadInputError(f"{where}: its K matrix has {len(k)} values, not 9", hint="the recording is damaged")
     if not any(k):
         return None
-    return Intrinsics(fx=k[0], fy=k[4], cx=k[2], cy=k[5],
-                      width=int(_get(msg, "width", 0)), height=int(_get(msg, "height", 0)))
+    intrinsics = Intrinsics(fx=k[0], fy=k[4], cx=k[2], cy=k[5],
+                            width=int(_get(msg, "width", 0)), height=int(_get(msg, "height", 0)))
+    check_intrinsics(intrinsics, where)
+    return intrinsics
 
 
 # ---------------------------------------------------------------- pixels
@@ -163,6 +167,7 @@ def _raw(img: ImageMsg, dtype: str, channels: int, where: str) -> np.ndarray:
     row = img.width * channels * dt.itemsize
     if img.width <= 0 or img.height <= 0:
         raise BadInputError(f"{where} is {img.width}x{img.height} pixels", hint="the recording is damaged")
+    check_dimensions(img.width, img.height, where)
     if img.step < row:
         raise BadInputError(f"{where} has step {img.step} bytes, less than a {img.width}-pixel "
                             f"{img.encoding} row ({row} bytes)", hint="the recording is damaged")
@@ -179,7 +184,16 @@ def _decompress(img: ImageMsg, flags: int, where: str) -> np.ndarray:
     if not any(f in img.format for f in ("png", "jpeg", "jpg")) or "compresseddepth" in img.format:
         raise BadInputError(f"{where} is compressed as {img.format!r}, which graspaudit cannot read "
                             "(it reads png and jpeg)", hint="record raw images, or png/jpeg compressed ones")
-    decoded = cv2.imdecode(np.frombuffer(img.data, dtype=np.uint8), flags) if img.data else None
+    if not img.data:
+        raise BadInputError(f"{where} does not decode as {img.format}", hint="the recording is damaged")
+    check_image_header(img.data[:HEAD_BYTES], where)
+    try:
+        decoded = cv2.imdecode(np.frombuffer(img.data, dtype=np.uint8), flags)
+    except MemoryError:
+        raise BadInputError(f"{where} needs more memory to decode than this machine has",
+                            hint="lower --limit image_pixels=VALUE to refuse such images sooner") from None
+    except cv2.error:
+        decoded = None
     if decoded is None:
         raise BadInputError(f"{where} does not decode as {img.format}", hint="the recording is damaged")
     return decoded
