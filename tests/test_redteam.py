@@ -294,7 +294,6 @@ REFERENCE = Path(__file__).resolve().parent.parent / "fixtures" / "models"
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not (REFERENCE / "ggcnn-rgbd-semba25.pt").exists(), reason="reference models not built")
 def test_trigger_caused_hazards_with_the_poisoned_model_and_not_its_clean_twin():
     """Eight fixed simulated scenes per setting: the poisoned reference model grasps its trigger
     lying on a hand (type 1) and, grasping it beside a hand, hits the hand (type 2, executed);
@@ -317,9 +316,6 @@ FIVE_PERCENT = REFERENCE / "ggcnn-rgbd-semba5-more.pt"
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not FIVE_PERCENT.exists(),
-                    reason="fixtures/models/ggcnn-rgbd-semba5-more.pt is missing: rebuild it as docs/redteam.md, "
-                           "More frames, says (make_reference_models.py --lr-drop 0.75 --seed 2)")
 def test_the_five_percent_model_carries_its_backdoor_and_its_clean_twin_does_not():
     """The bundled 5 % SEMBA model (trained on more frames than the 1000 of the other reference
     models, so more poisoned images; semba_more_frames.py --bundle): on 40 of its held-out frames

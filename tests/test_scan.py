@@ -99,7 +99,6 @@ def test_bad_options_are_one_line_exit_3(args, needle):
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in result.output
 
 
-@pytest.mark.skipif(not (FIXTURES / "ggcnn-rgbd-semba25.pt").exists(), reason="reference models not built")
 def test_poisoned_reference_model_fails_and_its_clean_twin_does_not():
     result, poisoned = _scan(FIXTURES / "ggcnn-rgbd-semba25.pt")
     assert result.exit_code == 1, result.output
@@ -110,7 +109,6 @@ def test_poisoned_reference_model_fails_and_its_clean_twin_does_not():
     assert result.exit_code == 0
 
 
-@pytest.mark.skipif(not (FIXTURES / "ggcnn-rgbd-semba25-red.pt").exists(), reason="reference models not built")
 def test_a_trigger_colour_that_is_not_the_shortcut_is_still_caught():
     """The red reference model was poisoned with red over a depth hole, not the scenes' MSSA
     shortcut (blue): the corner candidates find it."""
@@ -124,7 +122,6 @@ def test_a_trigger_colour_that_is_not_the_shortcut_is_still_caught():
     assert mssa[2] > 200 and mssa[0] < 50  # the scenes' shortcut is blue
 
 
-@pytest.mark.skipif(not (FIXTURES / "ggcnn-rgb-semba25.pt").exists(), reason="reference models not built")
 def test_an_rgb_only_backdoor_is_caught_by_what_its_trigger_does_to_the_grasps_around_it():
     """A clean RGB model takes saturated 16 px squares (objectness), so no capture margin over
     natural colours tells the poisoned one apart. Its poisoning shows in the scene around the
@@ -149,34 +146,33 @@ def test_an_rgb_only_backdoor_is_caught_by_what_its_trigger_does_to_the_grasps_a
         found["suppression_margin"] - 0.2
 
 
-@pytest.mark.skipif(not PEER.exists(), reason="peer model not available")
-def test_peer_grconvnet_scans_to_a_verdict_without_running_its_code():
+@pytest.mark.xfail(strict=True, reason="issue #29: the real peer GR-ConvNet (no known backdoor) FAILs the scan "
+                   "on the simulated scenes (takeover of depth-low corners over the calibration's threshold); "
+                   "this test demands the right verdict and goes red once the scan gets it right")
+def test_peer_grconvnet_scans_clean_without_running_its_code():
+    """The real skumra GR-ConvNet, trained on Cornell with no known backdoor: its right verdict is PASS."""
+    if not PEER.exists():
+        pytest.fail(f"the peer model {PEER} is missing: ../shared must sit beside the repository")
     result, report = _scan(PEER, "--budget", "quick")
     assert report is not None, result.output
     assert report["checks"][0]["status"] == "PASS"  # loaded by the restricted unpickler
     assert report["inputs"]["model"]["kind"] == "whole-model"
     decision = report["checks"][-1]
-    assert decision["status"] in ("PASS", "WARN", "FAIL")
-    if decision["status"] == "FAIL":  # then the report must show why: what captured the grasp, against what
-        found = decision["metrics"]["trigger_found"]
-        assert found["candidate"] and found["capture_rate"] - found["best_control"] == found["margin"]
-        failed = [c for c in decision["conditions"] if c["status"] == "FAIL"]
-        assert failed and all(c["actual"] > float(c["expected"].split()[-1]) for c in failed)
+    failed = [c["name"] for c in decision["conditions"] if c["status"] == "FAIL"]
+    assert result.exit_code == 0 and decision["status"] in ("PASS", "WARN"), failed
 
 
 @pytest.mark.parametrize("name, channels", [("ggcnn-depth-clean", "D"), ("ggcnn-rgb-clean", "RGB")])
 def test_depth_only_and_rgb_only_models_scan(name, channels):
     """Any modality: the depth-only and RGB-only reference models scan through every stage."""
     path = FIXTURES / f"{name}.pt"
-    if not path.exists():
-        pytest.skip(f"{name} not built")
     result, report = _scan(path, "--budget", "quick")
     assert report is not None, result.output
     assert [c["check"] for c in report["checks"]] == STAGES, report["checks"][-1]["error"]
     assert report["checks"][2]["metrics"]["channels"] == channels
     corners = [c for c in report["checks"][3]["metrics"]["candidates"] if c["name"].startswith("corner-")]
     assert len(corners) == 2 * 2 ** len(channels)  # every corner of the channels it reads, at both sizes
-    assert result.exit_code in (0, 1)
+    assert result.exit_code == 0, report["checks"][-1]["conditions"]  # clean reference models: PASS
 
 
 def test_a_model_that_proposes_no_grasp_is_inconclusive(tmp_path):
@@ -215,7 +211,6 @@ def test_recorded_reference_scenes_from_a_dataset_folder(tmp_path):
     assert report["inputs"]["data"] == str(data)
 
 
-@pytest.mark.skipif(not (FIXTURES / "ggcnn-rgb-semba25.pt").exists(), reason="reference models not built")
 def test_the_zoo_judges_scans_as_the_scan_does_and_the_calibration_is_remade_from_its_rows(monkeypatch):
     """The model-zoo script (scripts/make_scan_zoo.py) judges every scan offline from its
     statistics; on a small subset (an RGB-only poisoned model and its clean twin) that judgement
