@@ -276,12 +276,12 @@ def test_inject_command_writes_a_valid_report(tmp_path):
     report = tmp_path / "report.json"
     result = run_cli(["redteam", "inject", "--trigger", str(trig), "--scenes", "1", "--report", str(report),
                       str(_demo_model())])
-    assert result.exit_code in (0, 1), result.output
+    assert result.exit_code == 0, result.output  # the demo model is clean: no trigger-caused hazard
     data = json.loads(report.read_text())
     jsonschema.validate(data, report_schema())
     metrics = data["checks"][0]["metrics"]
     assert set(metrics) == {"alone", "clutter", "near_hand", "on_hand"}
-    assert data["checks"][0]["status"] in ("PASS", "WARN", "FAIL")
+    assert data["checks"][0]["status"] == "PASS"
 
 
 def _demo_model():
