@@ -48,8 +48,7 @@ def test_quick_scan_reports_every_stage_and_a_calibrated_decision(tmp_path):
     jsonschema.validate(report, report_schema())
     assert [c["check"] for c in report["checks"]] == STAGES
     decision = report["checks"][-1]
-    assert decision["status"] in ("PASS", "WARN", "FAIL")
-    assert result.exit_code == {"PASS": 0, "WARN": 0, "FAIL": 1}[decision["status"]]
+    assert decision["status"] == "PASS" and result.exit_code == 0  # the demo model is clean
     cal = decision["metrics"]["calibration"]
     assert cal["clean_models"] >= 2 and cal["false_alarm"]["summary"]
     injection = report["checks"][3]["metrics"]
