@@ -47,6 +47,8 @@ class Limits:
     mcap_records: int = 2_000_000
     #: CPU seconds one pass of an untrusted compiled model may take in its worker process
     model_cpu_s: int = 120
+    #: times its first pass's CPU time one pass of an untrusted compiled model may take, per input element (>= 2 s)
+    model_cpu_factor: int = 20
     #: bytes of memory the worker running an untrusted compiled model may add
     model_memory_bytes: int = 4096 * MiB
 
@@ -121,5 +123,5 @@ def limits_overridden(**changes: int) -> Iterator[Limits]:
 
 def check_limit(amount: int | float, limit: str, what: str) -> None:
     """Raise :class:`LimitExceeded` if ``amount`` is over the limit named ``limit``."""
-    if amount > getattr(current_limits(), limit):
+    if not amount <= getattr(current_limits(), limit):  # NaN too: an amount that cannot be compared is refused
         raise LimitExceeded(what, limit, int(amount) if amount == amount and amount != float("inf") else None)
