@@ -1,0 +1,100 @@
+"""A fixed-seed fuzz run over every input graspaudit reads (issue #27, item 5).
+
+For each input class, hypothesis (derandomized: the same cases on every run) picks a valid
+seed file and a random stream that drives tests/fuzz_harness.py's mutators; each case runs
+the real command in-process. Every case must keep the contract fuzz_harness documents:
+exit code in the class's documented set (never 70), one-line diagnostics only, no
+traceback, no hang past the deadline, no marker file. The whole run collects every
+violation (no shrinking: the failing inputs are saved for reproduction) and fails with
+the list.
+
+``KNOWN_BUGS`` holds the bugs this run finds in code being fixed elsewhere: a case whose
+violations all match a known bug makes the test xfail, not pass; a known bug that no
+case hits any more fails the test, so its entry is removed when the fix lands (strict).
+Any other violation fails.
+"""
+
+from __future__ import annotations
+
+import random
+import re
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import strategies as st
+
+import fuzz_harness as fh
+
+#: cases per input class (about 300 in all)
+CASES = {"model": 80, "image": 30, "depth": 40, "mcap": 50, "policy": 30, "scenario": 40, "scene": 30}
+#: scene specs whose valid render takes seconds (30 objects, piles): the long run covers them
+SLOW_SEEDS = {"clutter_two_hands", "hand_trigger_pile"}
+FAILURES = Path("/tmp/fuzz-failures/test_fuzz")
+
+#: (input class, regex over one violation) -> the bug, reported to the owner of that code
+KNOWN_BUGS: dict[tuple[str, str], str] = {
+    ("image", r"^native stderr: "): "graspaudit/imaging.py decodes with OpenCV, whose libpng, libjpeg and libtiff "
+                                   "print their own lines on stderr beside graspaudit's one error line",
+    ("depth", r"^native stderr: "): "graspaudit/imaging.py: OpenCV's libpng and libtiff print their own lines on "
+                                   "stderr beside graspaudit's one error line",
+}
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory, one_thread):
+    folder = tmp_path_factory.mktemp("fuzz")
+    seeds = fh.build_seeds(folder / "seeds")
+    work = folder / "work"
+    work.mkdir()
+    return seeds, work, work / "MARKER"
+
+
+def _known(input_class: str, violation: str) -> str | None:
+    for (cls, pattern), bug in KNOWN_BUGS.items():
+        if cls == input_class and re.search(pattern, violation):
+            return f"{cls}/{pattern}"
+    return None
+
+
+@pytest.mark.parametrize("input_class", list(CASES))
+def test_mutated_inputs_keep_the_contract(corpus, input_class):
+    seeds, work, marker = corpus
+    mine = [s for s in seeds if s.input_class == input_class and s.name not in SLOW_SEEDS]
+    assert mine, f"no seed for {input_class}"
+    allowed = fh.ALLOWED[input_class]
+    unknown: list[str] = []
+    known_hit: set[str] = set()
+    codes: dict[int | None, int] = {}
+    counter = [0]
+
+    @settings(max_examples=CASES[input_class], derandomize=True, deadline=None, database=None,
+              phases=[Phase.generate], suppress_health_check=list(HealthCheck))
+    @given(seed=st.sampled_from(mine), rng=st.randoms(use_true_random=False))
+    def one(seed: fh.Seed, rng: random.Random) -> None:
+        counter[0] += 1
+        others = [s.data for s in mine if s is not seed]
+        case = fh.make_case(seed, rng, marker, others)
+        outcome = fh.run_case(case, work, marker)
+        codes[outcome.exit_code] = codes.get(outcome.exit_code, 0) + 1
+        bad = fh.violations(outcome, allowed)
+        if not bad:
+            return
+        fh.save_failure(FAILURES, counter[0], case, outcome, bad)
+        labels = [_known(input_class, v) for v in bad]
+        if all(labels):
+            known_hit.update(labels)
+        else:
+            unknown.append(f"{seed.name} {list(case.mutations)}: {bad} "
+                           f"(saved in {FAILURES}, #{counter[0]:05d})")
+
+    one()
+    assert counter[0] >= CASES[input_class] // 2, counter  # hypothesis ran the cases asked for
+    assert not unknown, f"{len(unknown)} of {counter[0]} cases broke the contract:\n" + "\n".join(unknown)
+    stale = [k for k in (f"{c}/{p}" for c, p in KNOWN_BUGS if c == input_class) if k not in known_hit]
+    assert not stale, f"known bugs no case hits any more (fixed? remove them from KNOWN_BUGS): {stale}"
+    if known_hit:
+        pytest.xfail("known bugs: " + "; ".join(KNOWN_BUGS[tuple(k.split("/", 1))] for k in sorted(known_hit)))
+    # the run must reach past the first check: some cases refused, and (where a seed stays
+    # valid under light mutation) some accepted
+    assert codes.get(3, 0) > 0, codes
