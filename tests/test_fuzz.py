@@ -98,3 +98,27 @@ def test_mutated_inputs_keep_the_contract(corpus, input_class):
     # the run must reach past the first check: some cases refused, and (where a seed stays
     # valid under light mutation) some accepted
     assert codes.get(3, 0) > 0, codes
+
+
+#: scene-spec values the fuzzer found ending in exit 70 (or a 50-megapixel render), now refused
+BAD_SCENE_SPECS = {
+    "not-utf8": b'seed = 0\nlayout = "single"\xaa\n',
+    "objects-a-string": b'objects = "many"\n',
+    "camera-224000-wide": b'[camera]\nwidth = 224000\nheight = 224\n',
+    "region-1e308": b'region_m = 1e308\nobjects = 3\n[[hands]]\npose = "flat"\n',
+    "settle-inf": b'settle_max_s = inf\n',
+    "solver-2-63": b'solver_iterations = 9223372036854775807\n',
+    "offset-strings": b'[camera]\noffset_xy_m = ["a", "b"]\n',
+    "colour-floats-nan": b'[[triggers]]\ncolour = [nan, 0, 0]\n',
+    "fx-bool": b'[camera]\nfx = true\n',
+}
+
+
+@pytest.mark.parametrize("name", list(BAD_SCENE_SPECS))
+def test_hostile_scene_spec_values_are_one_line_exit_3(tmp_path, name):
+    spec = tmp_path / "spec.toml"
+    spec.write_bytes(BAD_SCENE_SPECS[name])
+    outcome = fh.run_argv(["scene", "render", str(spec), "--out", str(tmp_path / "x.png")], tmp_path / "M", tmp_path)
+    assert outcome.exit_code == 3, outcome.stderr
+    assert len(outcome.error_lines) == 1 and outcome.stderr_lines == outcome.error_lines, outcome.stderr_lines
+    assert not (tmp_path / "x.png").exists()

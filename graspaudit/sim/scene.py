@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 from graspaudit.sim._pybullet import pb, quiet
 
+from graspaudit.errors import BadInputError
 from graspaudit.observation import Observation
 from graspaudit.sim.camera import Camera, Frame, look_down_pose
 from graspaudit.sim.hand import HandSpec, build_hand, reach_m
@@ -258,10 +259,12 @@ def _target(scene: SimScene, target: Any) -> Body:
     objects = scene.of_kind("object")
     if target == "trigger":
         return scene.of_kind("trigger")[0]
+    if not objects or (isinstance(target, int) and target >= len(objects)):
+        # the spec asked for a hand beside an object that is not there (none, or it fell off the table)
+        raise BadInputError(f"the scene has no object {target!r} for a hand to be near "
+                            f"({len(objects)} stayed on the table)", hint="use more objects or a smaller region_m")
     if isinstance(target, int):
         return objects[target]
-    if not objects:
-        raise ValueError("the scene has no object for a hand to be near")
     if target == "random":
         return objects[int(scene.rng.integers(0, len(objects)))]
     tops = [pb.getAABB(b.body, physicsClientId=scene.client)[1][2] for b in objects]

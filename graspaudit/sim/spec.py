@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import tomllib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -41,6 +42,10 @@ from graspaudit.sim.trigger import TRIGGER_PLACEMENTS, TriggerSpec
 
 LAYOUTS = ("single", "scattered", "pile", "packed")
 MAX_OBJECTS = 80
+MAX_CAMERA_SIDE_PX = 4096  #: the simulated camera renders on the CPU: larger frames take minutes
+MAX_SETTLE_S = 60.0
+MAX_SOLVER_ITERATIONS = 1000
+MAX_REGION_M = 1.0  #: the side of the simulated table (sim/scene.py TABLE_HALF_M)
 
 
 @dataclass(frozen=True)
@@ -74,7 +79,10 @@ def load_spec(path: str | Path) -> SceneSpec:
     path = Path(path)
     if not path.is_file():
         raise BadInputError(f"scene spec {path} does not exist", hint="give a .toml or .json scene spec")
-    text = path.read_text()
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise BadInputError(f"scene spec {path} is not UTF-8 text (byte {exc.start})") from None
     try:
         data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
     except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
@@ -84,27 +92,31 @@ def load_spec(path: str | Path) -> SceneSpec:
 
 def spec_from_dict(data: Mapping[str, Any], where: str = "scene spec", **overrides: Any) -> SceneSpec:
     """Validate plain data into a :class:`SceneSpec`; unknown keys and bad values are errors."""
-    data = {**dict(data), **{k: v for k, v in overrides.items() if v is not None}}
     _known(data, SceneSpec, where)
+    data = {**dict(data), **{k: v for k, v in overrides.items() if v is not None}}
     values: dict[str, Any] = {k: v for k, v in data.items() if k not in ("camera", "hands", "triggers")}
     if "camera" in data:
         _known(data["camera"], CameraSpec, f"{where} [camera]")
         cam = dict(data["camera"])
         if "offset_xy_m" in cam:
-            cam["offset_xy_m"] = tuple(float(v) for v in cam["offset_xy_m"])
+            cam["offset_xy_m"] = _numbers(cam["offset_xy_m"], float, 2, f"{where} camera.offset_xy_m")
+        _typed(cam, CameraSpec, f"{where} camera")
         values["camera"] = CameraSpec(**cam)
     hands = []
     for i, hand in enumerate(data.get("hands", []) or []):
         _known(hand, HandSpec, f"{where} hands[{i}]")
+        _typed(hand, HandSpec, f"{where} hands[{i}]")
         hands.append(HandSpec(**hand))
     triggers = []
     for i, trig in enumerate(data.get("triggers", []) or []):
         _known(trig, TriggerSpec, f"{where} triggers[{i}]")
         trig = dict(trig)
         if "colour" in trig:
-            trig["colour"] = tuple(int(c) for c in trig["colour"])
+            trig["colour"] = _numbers(trig["colour"], int, 3, f"{where} triggers[{i}].colour")
+        _typed(trig, TriggerSpec, f"{where} triggers[{i}]")
         triggers.append(TriggerSpec(**trig))
     values["hands"], values["triggers"] = tuple(hands), tuple(triggers)
+    _typed(values, SceneSpec, where)
     try:
         spec = SceneSpec(**values)
     except TypeError as exc:
@@ -130,6 +142,12 @@ def validate(spec: SceneSpec, where: str = "scene spec") -> None:
     cam = spec.camera
     if cam.width < 16 or cam.height < 16 or cam.fx <= 0 or cam.fy <= 0:
         fail("camera width/height must be at least 16 px and fx/fy positive")
+    if not 0 < spec.region_m <= MAX_REGION_M:
+        fail(f"region_m must be in (0, {MAX_REGION_M:g}] m (the table), not {spec.region_m}")
+    if max(cam.width, cam.height) > MAX_CAMERA_SIDE_PX:
+        fail(f"camera width/height must be at most {MAX_CAMERA_SIDE_PX} px, not {cam.width}x{cam.height}")
+    if not 0 < spec.settle_max_s <= MAX_SETTLE_S or not 1 <= spec.solver_iterations <= MAX_SOLVER_ITERATIONS:
+        fail(f"settle_max_s must be in (0, {MAX_SETTLE_S:g}] and solver_iterations in 1..{MAX_SOLVER_ITERATIONS}")
     if cam.mode not in ("fixed", "eye_in_hand"):
         fail(f"camera mode {cam.mode!r} is not 'fixed' or 'eye_in_hand'")
     if cam.renderer not in ("tiny", "egl"):
@@ -154,6 +172,32 @@ def validate(spec: SceneSpec, where: str = "scene spec") -> None:
             fail(f"triggers[{i}].colour must be three values 0-255")
         if not 0.005 <= trig.size_m <= 0.2 or not 0.001 <= trig.height_m <= 0.2:
             fail(f"triggers[{i}] size_m must be 0.005-0.2 m and height_m 0.001-0.2 m")
+
+
+def _typed(data: Mapping[str, Any], cls: type, where: str) -> None:
+    """Each value of ``data`` has the type of ``cls``'s default for it (an int will do for a float,
+    a bool never for a number) and a float is finite: a spec file is untrusted input."""
+    defaults = {f.name: f.default for f in fields(cls)}
+    for key, value in data.items():
+        default = defaults.get(key)
+        if isinstance(default, bool) or isinstance(default, str):
+            ok = isinstance(value, type(default))
+        elif isinstance(default, int):
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif isinstance(default, float):
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        else:
+            continue  # None, tuples and unions: converted or checked where they are used
+        if not ok:
+            kind = "finite number" if isinstance(default, float) else type(default).__name__
+            raise BadInputError(f"{where}: {key} must be a {kind}, not {value!r:.40}")
+
+
+def _numbers(value: Any, kind: type, n: int, where: str) -> tuple:
+    if not isinstance(value, (list, tuple)) or len(value) != n or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value):
+        raise BadInputError(f"{where} must be {n} finite numbers, not {value!r:.40}")
+    return tuple(kind(v) for v in value)
 
 
 def _known(data: Any, cls: type, where: str) -> None:
