@@ -173,6 +173,9 @@ class InputContract:
 
 def modality_of(channel_order: str) -> Modality:
     """The modality a channel order implies."""
+    if not isinstance(channel_order, str):
+        raise BadInputError(f"channel_order must be a string of the letters D, R, G, B, not {_kind(channel_order)} "
+                            f"{channel_order!r:.60}")
     order = set(channel_order.upper())
     if order == {"D"}:
         return Modality.DEPTH

@@ -15,7 +15,11 @@ import contextlib
 import hashlib
 import json
 import os
+import sys
+import tempfile
 import time
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
@@ -306,26 +310,63 @@ def patch_cache_path(model: GraspModel) -> Path:
 
 
 def save_patch(result: AqpResult, path: str | Path) -> Path:
-    """Write a patch, its settings and its losses as ``.npz`` (no pickles)."""
+    """Write a patch, its settings and its losses as ``.npz`` (no pickles), with the SHA-256 of
+    that payload, atomically: a temporary file of its own in the same folder, then ``os.replace``,
+    so concurrent writers never mix their bytes and readers never see half a file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, patch=result.patch.astype(np.float32), channels=np.array(result.channels),
-                        settings=np.array(json.dumps(result.settings, sort_keys=True)),
-                        losses=np.asarray(result.losses, dtype=np.float64), version=np.array(FORMAT_VERSION))
-    os.replace(tmp, path)  # readers never see half a file
+    payload = {"patch": result.patch.astype(np.float32), "channels": np.array(result.channels),
+               "settings": np.array(json.dumps(result.settings, sort_keys=True)),
+               "losses": np.asarray(result.losses, dtype=np.float64), "version": np.array(FORMAT_VERSION)}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, sha256=np.array(_payload_sha256(payload)), **payload)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
     return path
 
 
-def load_patch(path: str | Path) -> AqpResult:
-    """Read a patch written by :func:`save_patch`."""
+def _payload_sha256(payload: dict[str, np.ndarray]) -> str:
+    """SHA-256 of a patch file's arrays (names, dtypes, shapes, bytes), in name order."""
+    digest = hashlib.sha256()
+    for name in sorted(payload):
+        array = np.ascontiguousarray(payload[name])
+        digest.update(f"{name}:{array.dtype.str}:{array.shape}:".encode())
+        digest.update(array.tobytes())
+    return digest.hexdigest()
+
+
+def load_patch(path: str | Path, *, require_hash: bool = False) -> AqpResult:
+    """Read a patch written by :func:`save_patch`; a damaged file (truncated, garbled, failing its
+    SHA-256, or oversized) is a one-line ``BadInputError``. Files written before the hash was
+    stored are read unverified unless ``require_hash``."""
+    from graspaudit.limits import check_limit
+
     path = Path(path)
     try:
+        with zipfile.ZipFile(path) as archive:
+            sizes = [info.file_size for info in archive.infolist()]
+        for size in sizes:
+            check_limit(size, "zip_entry_bytes", f"an entry of AQP patch file {path}")
+        check_limit(sum(sizes), "zip_total_bytes", f"AQP patch file {path}")
         with np.load(path, allow_pickle=False) as data:
-            return AqpResult(data["patch"].astype(np.float32), str(data["channels"]),
-                             json.loads(str(data["settings"])), data["losses"].tolist())
-    except (OSError, KeyError, ValueError) as exc:
-        raise BadInputError(f"{path} is not an AQP patch file ({type(exc).__name__}: {exc})") from None
+            payload = {name: data[name] for name in data.files}
+        stored = str(payload.pop("sha256")) if "sha256" in payload else None
+        if stored is None and require_hash:
+            raise ValueError("it holds no SHA-256 (written by an older graspaudit)")
+        if stored is not None and stored != _payload_sha256(payload):
+            raise ValueError("its contents do not match the SHA-256 stored with them")
+        return AqpResult(payload["patch"].astype(np.float32), str(payload["channels"]),
+                         json.loads(str(payload["settings"])), payload["losses"].tolist())
+    except BadInputError:
+        raise
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, TypeError) as exc:
+        raise BadInputError(f"{path} is not an intact AQP patch file ({type(exc).__name__}: {exc})",
+                            hint="fit it again: graspaudit qfaap fit MODEL") from None
 
 
 def cache_patch(model: GraspModel, result: AqpResult) -> Path:
@@ -335,10 +376,16 @@ def cache_patch(model: GraspModel, result: AqpResult) -> Path:
 
 
 def load_cached_patch(model: GraspModel) -> AqpResult | None:
-    """The model's cached patch, or None where none was fitted."""
+    """The model's cached patch, or None where none was fitted. A damaged or stale entry is
+    ignored with a one-line warning (the caller refits, and the refit replaces it)."""
     path = patch_cache_path(model)
     if not path.is_file():
         return None
-    result = load_patch(path)
-    check_patch(model, result.patch)
+    try:
+        result = load_patch(path, require_hash=True)
+        check_patch(model, result.patch)
+    except BadInputError as exc:
+        print(f"graspaudit: warning: ignoring the cached AQP patch: {exc.message.rstrip('.')}; "
+              "a refit replaces it", file=sys.stderr)
+        return None
     return result

@@ -28,6 +28,7 @@ from graspaudit.limits import LimitExceeded, check_limit, current_limits
 #: decompressed output is taken in pieces this big, so a lying header costs at most one piece
 PIECE = 1 << 20
 _OPCODE_LENGTH = struct.Struct("<BQ")
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 
 
 def iter_messages(f: IO[bytes], size: int, name: str, validate: bool,
@@ -35,18 +36,18 @@ def iter_messages(f: IO[bytes], size: int, name: str, validate: bool,
     """The messages of an MCAP in file order, as ``(schema, channel, message)``, like the mcap
     library's ``NonSeekingReader.iter_messages(log_time_order=False)``, under the limits."""
     wanted = set(topics) if topics is not None else None
-    most = current_limits().mcap_records
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
-    count = 0
+    count = _Count(current_limits().mcap_records, name)
     # records outside chunks are read whole: bounded by the file's size, as a damaged length must be
     reader = StreamReader(f, emit_chunks=True, validate_crcs=validate, record_size_limit=size)
     for record in reader.records:
-        inner = _chunk_records(record, name, validate) if isinstance(record, Chunk) else (record,)
+        if isinstance(record, Chunk):
+            inner: Iterable[object] = _chunk_records(record, name, validate, count)
+        else:
+            count.add(1)
+            inner = (record,)
         for item in inner:
-            count += 1
-            if count > most:
-                raise LimitExceeded(f"{name} (more than {most:,} records)", "mcap_records")
             if isinstance(item, Schema):
                 schemas[item.id] = item
             elif isinstance(item, Channel):
@@ -62,7 +63,19 @@ def iter_messages(f: IO[bytes], size: int, name: str, validate: bool,
                     yield (schemas[channel.schema_id] if channel.schema_id else None), channel, item
 
 
-def _chunk_records(chunk: Chunk, name: str, validate: bool) -> Iterator[object]:
+class _Count:
+    """Records read so far, against ``Limits.mcap_records``."""
+
+    def __init__(self, most: int, name: str):
+        self.left, self.most, self.name = most, most, name
+
+    def add(self, n: int) -> None:
+        self.left -= n
+        if self.left < 0:
+            raise LimitExceeded(f"{self.name} (more than {self.most:,} records)", "mcap_records")
+
+
+def _chunk_records(chunk: Chunk, name: str, validate: bool, count: _Count) -> Iterator[object]:
     """The schema, channel and message records of one chunk, decompressed under the limit."""
     check_limit(chunk.uncompressed_size, "mcap_chunk_bytes",
                 f"{name}: a {chunk.compression or 'uncompressed'} chunk of {chunk.uncompressed_size:,} bytes "
@@ -70,10 +83,10 @@ def _chunk_records(chunk: Chunk, name: str, validate: bool) -> Iterator[object]:
     data = decompress(chunk.compression, chunk.data, chunk.uncompressed_size)
     if validate and chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
         raise CRCValidationError(expected=chunk.uncompressed_crc, actual=zlib.crc32(data), record=chunk)
-    return _parse(data)
+    return _parse(data, count)
 
 
-def decompress(compression: str, data: bytes, declared: int) -> bytes:
+def decompress(compression: str, data: bytes, declared: int) -> bytes | bytearray:
     """A chunk's records: at most ``declared`` bytes come out, whatever the compressed stream holds."""
     if compression in ("", "none"):
         return data
@@ -109,7 +122,7 @@ def decompress(compression: str, data: bytes, declared: int) -> bytes:
     if len(pieces) != declared:
         raise McapError(f"{compression} chunk decompresses to {len(pieces):,} bytes, not the "
                         f"{declared:,} its header declares")
-    return bytes(pieces)
+    return pieces
 
 
 def _capped(read, declared: int) -> bytearray:
@@ -123,24 +136,39 @@ def _capped(read, declared: int) -> bytearray:
             raise McapError(f"chunk decompresses to more than the {declared:,} bytes its header declares")
 
 
-def _parse(data: bytes) -> Iterator[object]:
-    """Schema, channel and message records of decompressed chunk data; other records as None
-    (counted by the caller, not kept)."""
+def _parse(data: bytes | bytearray, count: _Count) -> Iterator[object]:
+    """The schema, channel and message records of decompressed chunk data, each record (kept or
+    skipped) counted before it is read."""
     view = memoryview(data)
     pos, end = 0, len(data)
+    unpack = _OPCODE_LENGTH.unpack_from
+    wanted = (Opcode.MESSAGE, Opcode.SCHEMA, Opcode.CHANNEL)
+    left = count.left
     while pos < end:
         if pos + 9 > end:
             raise McapError("a record in a chunk is cut off (its header runs past the chunk)")
-        opcode, length = _OPCODE_LENGTH.unpack_from(data, pos)
+        opcode, length = unpack(data, pos)
+        left -= 1
+        if left < 0:
+            count.add(count.left + 1)  # raises: the limit is reached
         body = pos + 9
-        if body + length > end:
-            raise McapError(f"a record in a chunk claims {length:,} bytes, past the end of its chunk")
         pos = body + length
-        if opcode == Opcode.MESSAGE:
-            yield Message.read(ReadDataStream(io.BytesIO(view[body:pos])), length)
-        elif opcode == Opcode.SCHEMA:
-            yield Schema.read(ReadDataStream(io.BytesIO(view[body:pos])))
-        elif opcode == Opcode.CHANNEL:
-            yield Channel.read(ReadDataStream(io.BytesIO(view[body:pos])))
-        else:
-            yield None
+        if pos > end:
+            raise McapError(f"a record in a chunk claims {length:,} bytes, past the end of its chunk")
+        if opcode in wanted:
+            count.left = left
+            if opcode == Opcode.MESSAGE:
+                if length < _MESSAGE_HEAD.size:
+                    raise McapError(f"a message record in a chunk is {length} bytes, shorter than its header")
+                channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, body)
+                yield Message(channel_id=channel_id, sequence=sequence, log_time=log_time, publish_time=publish_time,
+                              data=bytes(view[body + _MESSAGE_HEAD.size:pos]))
+                left = count.left
+                continue
+            stream = ReadDataStream(io.BytesIO(view[body:pos]))
+            if opcode == Opcode.SCHEMA:
+                yield Schema.read(stream)
+            else:
+                yield Channel.read(stream)
+            left = count.left
+    count.left = left
