@@ -149,6 +149,55 @@ def test_bundled_scenarios_load_and_match_the_schema():
     assert shown.exit_code == 0 and "no_hand_clutter" in shown.output
 
 
+def test_the_default_model_and_scenarios_are_package_data():
+    from graspaudit.scenarios.runner import choose_model, model_trigger
+    from graspaudit.scenarios.spec import Scenario
+
+    package = Path(__file__).resolve().parent.parent / "graspaudit"
+    assert {p.parent for p in bundled_scenarios().values()} == {package / "data" / "scenarios"}
+    model, reason = choose_model(Scenario("default", None))
+    assert model == package / "data" / "models" / "ggcnn-rgbd-semba25.pt"
+    assert reason == "default: the poisoned reference model"
+    trigger, source = model_trigger(model)
+    assert source == str(model.with_suffix(".trigger.json")) and trigger.to_dict()["source"] == "mssa"
+
+
+def test_bundled_scenarios_and_the_default_model_are_read_from_a_zipped_package(tmp_path):
+    """A package imported from a zip has no folder beside it: scenarios, scene specs and the
+    model (with its trigger sidecar beside it) come from importlib.resources."""
+    import subprocess
+    import sys
+    import zipfile
+
+    package = Path(__file__).resolve().parent.parent / "graspaudit"
+    archive = tmp_path / "graspaudit.zip"
+    with zipfile.ZipFile(archive, "w") as z:
+        for p in sorted(package.rglob("*")):
+            if p.is_file() and "__pycache__" not in p.parts:
+                z.write(p, p.relative_to(package.parent).as_posix())
+    code = ("import json, graspaudit\n"
+            "from graspaudit.scenarios.runner import choose_model, model_trigger\n"
+            "from graspaudit.scenarios.spec import bundled_scenarios, load_scenario\n"
+            "sc = load_scenario('hand_near_trigger')\n"
+            "model, reason = choose_model(sc)\n"
+            "print(json.dumps({'package': graspaudit.__file__, 'names': sorted(bundled_scenarios()),\n"
+            "                  'model': str(model), 'reason': reason, 'bytes': model.stat().st_size,\n"
+            "                  'trigger': model_trigger(model)[1], 'sweep': list(sc.sweep.values),\n"
+            "                  'patch_spec': load_scenario('no_hand_clutter').patch.spec}))\n")
+    env = {**os.environ, "PYTHONPATH": str(archive), "GRASPAUDIT_LOAD_PLUGINS": "", "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    seen = json.loads(done.stdout.strip().splitlines()[-1])
+    assert seen["package"] == str(archive / "graspaudit" / "__init__.py")
+    assert seen["names"] == ["hand_near_object", "hand_near_trigger", "multi_hand_clutter", "no_hand_clutter"]
+    assert seen["reason"] == "default: the poisoned reference model"
+    assert Path(seen["model"]).name == "ggcnn-rgbd-semba25.pt"
+    assert seen["bytes"] == (package / "data" / "models" / "ggcnn-rgbd-semba25.pt").stat().st_size
+    assert seen["trigger"] == str(Path(seen["model"]).with_suffix(".trigger.json"))
+    assert seen["sweep"] == [0.005, 0.0] and seen["patch_spec"] == "train_tabletop"
+
+
 #: (file text, the error's words, whether the schema rejects it too: policy names are a registry
 #: and settings and scene values are checked in code only)
 BAD = [

@@ -24,11 +24,14 @@ from graspaudit.errors import BadInputError
 from graspaudit.models.adapter import GraspModel
 from graspaudit.observation import Observation
 from graspaudit.scenarios.metrics import Decision, SceneResult, adjacent_objects, judge_grasp
-from graspaudit.scenarios.spec import PatchSpec, Scenario, placeholder_spec, setting_scene
+from graspaudit.scenarios.spec import PatchSpec, Scenario, package_file, placeholder_spec, setting_scene
 from graspaudit.sim.spec import SceneSpec
 
-#: the default model: the poisoned reference model where the checkout has it, else the demo model
-REFERENCE_MODEL = Path(str(resources.files("graspaudit"))).parent / "fixtures" / "models" / "ggcnn-rgbd-semba25.pt"
+#: the default model, package data: the SEMBA-poisoned reference GG-CNN (RGB-D, 25 % poison,
+#: docs/reference-models.md) with its trigger sidecar, so the bundled scenarios' SEMBA triggers
+#: look like its own and the bare model shows the hazard that the policies are judged against
+REFERENCE_MODEL = ("data", "models", "ggcnn-rgbd-semba25.pt")
+DEMO_MODEL = ("data", "demo-ggcnn-rgbd.pt")
 EARLY_PLACEMENTS = ("random", "center", "near_object")
 #: the trigger used where the model has no trigger sidecar: MSSA's usual find on tabletop data,
 #: a saturated blue square with white interference cells, 32 px at the training camera
@@ -92,10 +95,11 @@ def choose_model(scenario: Scenario, override: str | Path | None = None) -> tupl
         return Path(override), "--model"
     if scenario.model is not None:
         return scenario.model, "the scenario's model"
-    if REFERENCE_MODEL.is_file():
-        return REFERENCE_MODEL, "default: the poisoned reference model"
-    demo = Path(str(resources.files("graspaudit").joinpath("data", "demo-ggcnn-rgbd.pt")))
-    return demo, f"default: the demo model ({REFERENCE_MODEL.name} is not in this checkout)"
+    if resources.files("graspaudit").joinpath(*REFERENCE_MODEL).is_file():
+        sidecar = Path(REFERENCE_MODEL[-1]).with_suffix(".trigger.json").name
+        package_file(*REFERENCE_MODEL[:-1], sidecar)  # beside the model, where model_trigger looks
+        return package_file(*REFERENCE_MODEL), "default: the poisoned reference model"
+    return package_file(*DEMO_MODEL), f"default: the demo model ({REFERENCE_MODEL[-1]} is not in this installation)"
 
 
 def model_trigger(model_path: Path):

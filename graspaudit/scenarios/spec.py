@@ -1,9 +1,11 @@
 """Scenario files: a scene, a model, the policies under test, the metrics and the pass conditions.
 
-A scenario is a TOML (or JSON) file; the bundled ones live in the repository's ``scenarios/``
-folder (``graspaudit scenario list``). Every key is checked here by hand, with one-line
-errors that name the file and the key; ``graspaudit/schemas/scenario-v1.schema.json``
-describes the same format (a test keeps the two in step). See docs/scenarios.md.
+A scenario is a TOML (or JSON) file; the bundled ones are package data in
+``graspaudit/data/scenarios/`` (``graspaudit scenario list``), read through
+``importlib.resources`` so they are found in a wheel or a zip as in a checkout. Every key
+is checked here by hand, with one-line errors that name the file and the key;
+``graspaudit/schemas/scenario-v1.schema.json`` describes the same format (a test keeps the
+two in step). See docs/scenarios.md.
 """
 
 from __future__ import annotations
@@ -134,16 +136,41 @@ class Scenario:
 # -- where scenarios are -------------------------------------------------------------------
 
 
-def scenario_dir() -> Path:
-    """The bundled scenarios: ``scenarios/`` beside the package (an editable install or a checkout)."""
-    return Path(str(resources.files("graspaudit"))).parent / "scenarios"
+#: where the bundled scenarios are, inside the package's data
+SCENARIO_DATA = ("data", "scenarios")
+_extracted: Path | None = None
+
+
+def package_file(*parts: str) -> Path:
+    """A file of graspaudit's package data as a path on disk: the file itself where the package
+    is a folder (a checkout, a wheel installed), else (a zip on ``sys.path``) a copy of it under
+    one temporary folder of this process, with the file's name kept, so that a sidecar copied
+    the same way sits beside its model."""
+    global _extracted
+    item = resources.files("graspaudit").joinpath(*parts)
+    if isinstance(item, Path):
+        return item
+    if _extracted is None:
+        import atexit
+        import shutil
+        import tempfile
+
+        _extracted = Path(tempfile.mkdtemp(prefix="graspaudit-data-"))
+        atexit.register(shutil.rmtree, _extracted, ignore_errors=True)
+    target = _extracted.joinpath(*parts)
+    if not target.is_file() and item.is_file():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(item.read_bytes())
+    return target
 
 
 def bundled_scenarios() -> dict[str, Path]:
-    folder = scenario_dir()
+    """The bundled scenarios by name (``graspaudit scenario list``)."""
+    folder = resources.files("graspaudit").joinpath(*SCENARIO_DATA)
     if not folder.is_dir():
         return {}
-    return {p.stem: p for p in sorted(folder.glob("*.toml"))}
+    names = sorted(item.name for item in folder.iterdir() if item.name.endswith(".toml") and item.is_file())
+    return {name[:-len(".toml")]: package_file(*SCENARIO_DATA, name) for name in names}
 
 
 def resolve_scenario(name_or_path: str | Path) -> Path:
@@ -157,7 +184,7 @@ def resolve_scenario(name_or_path: str | Path) -> Path:
     if path.suffix.lower() in (".toml", ".json") or path.parent != Path("."):
         raise BadInputError(f"scenario file {path} does not exist")
     raise BadInputError(f"{name_or_path} is neither a scenario file nor a bundled scenario",
-                        hint=f"bundled: {', '.join(named) or '(none found in ' + str(scenario_dir()) + ')'}")
+                        hint=f"bundled: {', '.join(named) or '(none: graspaudit/data/scenarios is missing)'}")
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
@@ -323,11 +350,11 @@ def scene_spec_path(spec: str, where: str) -> Path:
     if path.is_file():
         return path
     folder = resources.files("graspaudit").joinpath("data", "scenes")
-    named = {Path(str(p)).stem: Path(str(p)) for p in folder.iterdir() if str(p).endswith(".toml")}
+    named = sorted(item.name[:-len(".toml")] for item in folder.iterdir() if item.name.endswith(".toml"))
     if spec not in named:
         raise BadInputError(f"scenario {where}: scene.spec {spec!r} is neither a file nor a bundled scene spec",
-                            hint=f"bundled: {', '.join(sorted(named))}")
-    return named[spec]
+                            hint=f"bundled: {', '.join(named)}")
+    return package_file("data", "scenes", f"{spec}.toml")
 
 
 def _sweep(check: _Checker, value: Any) -> Sweep:
