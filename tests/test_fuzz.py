@@ -122,3 +122,44 @@ def test_hostile_scene_spec_values_are_one_line_exit_3(tmp_path, name):
     assert outcome.exit_code == 3, outcome.stderr
     assert len(outcome.error_lines) == 1 and outcome.stderr_lines == outcome.error_lines, outcome.stderr_lines
     assert not (tmp_path / "x.png").exists()
+
+
+def test_the_marker_payload_runs_code_when_a_plain_unpickler_lets_it(tmp_path):
+    """The pickle payload the mutators splice in is live: were graspaudit to unpickle it
+    unrestricted, the marker would appear (so its absence in the runs above means something)."""
+    import pickle
+
+    marker = tmp_path / "MARKER"
+    assert pickle.loads(b"\x80\x02" + fh.marker_payload(marker) + b"N.") is None
+    assert marker.exists()
+
+
+def test_the_judge_flags_each_broken_promise():
+    ok = fh.Outcome(3, "", "graspaudit: error: bad. fix it\n", ["graspaudit: error: bad. fix it"])
+    assert fh.violations(ok, frozenset({0, 3})) == []
+    cases = {
+        "exit 70": fh.Outcome(70, "", "", ["graspaudit: error: internal error (ValueError: x)"]),
+        "exit 4 not in": fh.Outcome(4, "", "", ["graspaudit: error: refused"]),
+        "2 error lines": fh.Outcome(3, "", "", ["graspaudit: error: a", "graspaudit: error: b"]),
+        "without an error line": fh.Outcome(3, "", "", []),
+        "not from graspaudit": fh.Outcome(0, "", "", ["UserWarning: something"]),
+        "native stderr": fh.Outcome(3, "", "", ["graspaudit: error: a"], ["libpng error: bad"]),
+        "traceback": fh.Outcome(0, "Traceback (most recent call last):\n", "", [], traceback=True),
+        "hung": fh.Outcome(None, "", "", hung=True),
+        "marker created": fh.Outcome(4, "", "", ["graspaudit: error: refused"], marker=True),
+    }
+    for expected, outcome in cases.items():
+        found = fh.violations(outcome, frozenset({0, 3}))
+        assert any(expected in v for v in found), (expected, found)
+
+
+def test_a_hang_is_cut_at_the_deadline(tmp_path, monkeypatch):
+    import time
+
+    import graspaudit.inspection
+
+    monkeypatch.setattr(graspaudit.inspection, "inspect_model_file", lambda *a, **k: time.sleep(30))
+    started = time.monotonic()
+    outcome = fh.run_argv(["inspect", str(fh.DEMO_MODEL)], tmp_path / "M", tmp_path, deadline_s=0.5)
+    assert outcome.hung and outcome.exit_code is None
+    assert time.monotonic() - started < 10
