@@ -8,6 +8,7 @@ key is checked: an unknown one is an error, never silently ignored. See docs/ci-
 from __future__ import annotations
 
 import datetime as _dt
+import math
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -22,7 +23,17 @@ DEFAULT_CHECKS = ("file_safety", "backdoor_scan")
 BUDGETS = ("quick", "standard", "thorough")
 FAIL_ON = ("fail", "warn")
 KEYS = ("checks", "optional_checks", "scenarios", "fail_on", "warn_only", "seed", "budget", "data",
-        "limits", "waivers")
+        "limits", "waivers", "max_waiver_days", "timeout_s")
+#: how far ahead a waiver may expire unless the policy's ``max_waiver_days`` says otherwise
+MAX_WAIVER_DAYS = 365
+#: the most ``max_waiver_days`` may be: ten years is a permanent waiver by another name
+WAIVER_DAYS_CEILING = 3650
+#: seeds are 32-bit: every random generator a check may use takes them
+SEED_CEILING = 2**32 - 1
+#: the largest magnitude of a limit a policy may set: beyond it a threshold judges nothing
+LIMIT_CEILING = 1e6
+#: the longest ``[timeout_s]`` a check or scenario may get (a day)
+TIMEOUT_CEILING_S = 86400.0
 WAIVER_KEYS = ("check", "condition", "reason", "expires")
 
 
@@ -57,6 +68,9 @@ class Policy:
     data: Path | None = None
     limits: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
     waivers: tuple[Waiver, ...] = ()
+    max_waiver_days: int = MAX_WAIVER_DAYS
+    #: seconds a check (by name) or a scenario (``scenario:NAME``) may run; the rest keep their defaults
+    timeouts: Mapping[str, float] = field(default_factory=dict)
     source: str = "built-in defaults"
     overridden: tuple[str, ...] = ()  #: keys a command-line flag set
 
@@ -64,7 +78,7 @@ class Policy:
         """This policy with every flag that was given (not None) in place of the file's value."""
         given = {k: v for k, v in flags.items() if v is not None}
         where = "the command line"
-        checked = {"seed": _integer(given["seed"], "--seed", where)} if "seed" in given else {}
+        checked = {"seed": _seed(given["seed"], "--seed", where)} if "seed" in given else {}
         for key, choices in (("budget", BUDGETS), ("fail_on", FAIL_ON)):
             if key in given:
                 checked[key] = _choice(given[key], choices, "--" + key.replace("_", "-"), where)
@@ -79,13 +93,15 @@ class Policy:
                 "scenarios": list(self.scenarios), "fail_on": self.fail_on, "warn_only": self.warn_only,
                 "seed": self.seed, "budget": self.budget, "data": str(self.data) if self.data else None,
                 "limits": {c: dict(v) for c, v in sorted(self.limits.items())},
-                "waivers": [w.to_dict() for w in self.waivers], "overridden_by_flags": list(self.overridden)}
+                "waivers": [w.to_dict() for w in self.waivers], "max_waiver_days": self.max_waiver_days,
+                "timeout_s": dict(sorted(self.timeouts.items())), "overridden_by_flags": list(self.overridden)}
 
 
-def load_policy(path: Path | None, cwd: Path, registry: Any = None) -> Policy:
+def load_policy(path: Path | None, cwd: Path, registry: Any = None, today: _dt.date | None = None) -> Policy:
     """The policy from ``path``, else ``cwd/graspaudit.toml``, else ``cwd/pyproject.toml``'s
     ``[tool.graspaudit]``, else the defaults; ``[limits.*]`` keys are checked against the
-    installed checks' ``Check.limits``."""
+    installed checks' ``Check.limits``, waivers against ``today``'s horizon."""
+    today = today or _dt.date.today()
     if path is not None:
         if not Path(path).is_file():
             raise BadInputError(f"policy file {path} does not exist", hint="check the --policy path")
@@ -95,14 +111,14 @@ def load_policy(path: Path | None, cwd: Path, registry: Any = None) -> Policy:
             if table is None:
                 raise BadInputError(f"{path} has no [tool.graspaudit] table",
                                     hint="add one, or give a graspaudit.toml with the keys at the top level")
-            return _build(table, Path(path), "tool.graspaudit.", registry)
-        return _build(found, Path(path), "", registry)
+            return _build(table, Path(path), "tool.graspaudit.", registry, today)
+        return _build(found, Path(path), "", registry, today)
     if (cwd / POLICY_FILE).is_file():
-        return _build(_read_toml(cwd / POLICY_FILE), cwd / POLICY_FILE, "", registry)
+        return _build(_read_toml(cwd / POLICY_FILE), cwd / POLICY_FILE, "", registry, today)
     if (cwd / "pyproject.toml").is_file():
         table = _tool_table(_read_toml(cwd / "pyproject.toml"), cwd / "pyproject.toml")
         if table is not None:
-            return _build(table, cwd / "pyproject.toml", "tool.graspaudit.", registry)
+            return _build(table, cwd / "pyproject.toml", "tool.graspaudit.", registry, today)
     return Policy()
 
 
@@ -123,7 +139,7 @@ def _tool_table(document: dict[str, Any], path: Path) -> dict[str, Any] | None:
     return table
 
 
-def _build(table: dict[str, Any], path: Path, prefix: str, registry: Any) -> Policy:
+def _build(table: dict[str, Any], path: Path, prefix: str, registry: Any, today: _dt.date) -> Policy:
     where = str(path)
     _known(table, KEYS, prefix, where)
     values: dict[str, Any] = {}
@@ -146,7 +162,7 @@ def _build(table: dict[str, Any], path: Path, prefix: str, registry: Any) -> Pol
             raise BadInputError(f"{where}: {prefix}warn_only must be true or false, not {table['warn_only']!r}")
         values["warn_only"] = table["warn_only"]
     if "seed" in table:
-        values["seed"] = _integer(table["seed"], prefix + "seed", where)
+        values["seed"] = _seed(table["seed"], prefix + "seed", where)
     if "data" in table:
         if not isinstance(table["data"], str) or not table["data"]:
             raise BadInputError(f"{where}: {prefix}data must be a path (a string), not {table['data']!r}")
@@ -154,8 +170,17 @@ def _build(table: dict[str, Any], path: Path, prefix: str, registry: Any) -> Pol
     run = set(checks) | set(values.get("optional_checks", ()))
     if "limits" in table:
         values["limits"] = _limits(table["limits"], run, prefix + "limits", where, registry)
+    if "max_waiver_days" in table:
+        values["max_waiver_days"] = _integer(table["max_waiver_days"], prefix + "max_waiver_days", where)
+        if not 1 <= values["max_waiver_days"] <= WAIVER_DAYS_CEILING:
+            raise BadInputError(f"{where}: {prefix}max_waiver_days is {values['max_waiver_days']}",
+                                hint=f"give a number of days from 1 to {WAIVER_DAYS_CEILING}")
     if "waivers" in table:
-        values["waivers"] = _waivers(table["waivers"], run, prefix + "waivers", where)
+        values["waivers"] = _waivers(table["waivers"], run, prefix + "waivers", where, today,
+                                     values.get("max_waiver_days", MAX_WAIVER_DAYS), prefix)
+    if "timeout_s" in table:
+        scenarios = {f"scenario:{name}" for name in values.get("scenarios", ())}
+        values["timeouts"] = _timeouts(table["timeout_s"], run | scenarios, prefix + "timeout_s", where)
     return Policy(**values, source=f"{where} [tool.graspaudit]" if prefix else where)
 
 
@@ -190,6 +215,23 @@ def _integer(value: Any, key: str, where: str) -> int:
     return value
 
 
+def _seed(value: Any, key: str, where: str) -> int:
+    seed = _integer(value, key, where)
+    if not 0 <= seed <= SEED_CEILING:
+        raise BadInputError(f"{where}: {key} is {seed}", hint=f"a seed is a whole number from 0 to {SEED_CEILING}")
+    return seed
+
+
+def _number(value: Any, key: str, where: str) -> float:
+    """A finite number: inf or nan as a threshold would let anything through (or nothing)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise BadInputError(f"{where}: {key} must be a number, not {value!r}")
+    if not math.isfinite(value):
+        raise BadInputError(f"{where}: {key} is {value!r}, not a finite number",
+                            hint="a threshold of inf or nan judges nothing; give the value it should be")
+    return value
+
+
 def _existing(path: Path, key: str, where: str) -> Path:
     if not path.exists():
         raise BadInputError(f"{where}: {key} {path} does not exist", hint="check the path to the reference scenes")
@@ -212,14 +254,33 @@ def _limits(value: Any, run: set[str], key: str, where: str, registry: Any) -> d
         if installed is not None:  # a check that is not installed errors (or warns) on its own
             _known(table, sorted(installed.limits), f"{key}.{check}.", where,
                    none_known=f"check {check} has no limits a policy can set")
+        ranges = installed.limit_ranges if installed is not None else {}
         for name, number in table.items():
-            if isinstance(number, bool) or not isinstance(number, (int, float)):
-                raise BadInputError(f"{where}: {key}.{check}.{name} must be a number, not {number!r}")
+            _number(number, f"{key}.{check}.{name}", where)
+            low, high = ranges.get(name, (-LIMIT_CEILING, LIMIT_CEILING))
+            if not low <= number <= high:
+                raise BadInputError(f"{where}: {key}.{check}.{name} is {number!r}, outside {low:g} to {high:g}",
+                                    hint=f"{check} judges nothing sensibly with such a {name}; give a value in range")
         out[check] = dict(table)
     return out
 
 
-def _waivers(value: Any, run: set[str], key: str, where: str) -> tuple[Waiver, ...]:
+def _timeouts(value: Any, run: set[str], key: str, where: str) -> dict[str, float]:
+    if not isinstance(value, dict):
+        raise BadInputError(f"{where}: {key} must be a table of seconds by check ([{key}])")
+    _known(value, sorted(run), key + ".", where)
+    out = {}
+    for name, seconds in value.items():
+        _number(seconds, f"{key}.{name}", where)
+        if not 0 < seconds <= TIMEOUT_CEILING_S:
+            raise BadInputError(f"{where}: {key}.{name} is {seconds!r}",
+                                hint=f"give seconds above 0 and at most {TIMEOUT_CEILING_S:g} (a day)")
+        out[name] = float(seconds)
+    return out
+
+
+def _waivers(value: Any, run: set[str], key: str, where: str, today: _dt.date, max_days: int,
+             prefix: str) -> tuple[Waiver, ...]:
     if not isinstance(value, list) or not all(isinstance(w, dict) for w in value):
         raise BadInputError(f"{where}: {key} must be an array of tables ([[waivers]])")
     out = []
@@ -239,6 +300,11 @@ def _waivers(value: Any, run: set[str], key: str, where: str) -> tuple[Waiver, .
         if isinstance(expires, _dt.datetime) or not isinstance(expires, _dt.date):
             raise BadInputError(f"{where}: {at}.expires must be a TOML date, not {expires!r}",
                                 hint="write it unquoted, e.g. expires = 2026-06-30")
+        if (expires - today).days > max_days:
+            raise BadInputError(f"{where}: {at}.expires {expires.isoformat()} is more than {max_days} days ahead "
+                                f"of today ({today.isoformat()})",
+                                hint=f"a waiver is time-boxed: expire it sooner, or raise {prefix}max_waiver_days "
+                                     "in the policy if the longer waiver is meant")
         condition = entry.get("condition")
         if condition is not None and (not isinstance(condition, str) or not condition):
             raise BadInputError(f"{where}: {at}.condition must be a condition's name, not {condition!r}")

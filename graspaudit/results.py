@@ -124,6 +124,12 @@ class Check:
     plugin: str = "graspaudit"
     #: the thresholds a policy may set, with their defaults (``context["limits"]`` overrides them)
     limits: dict[str, float] = field(default_factory=dict)
+    #: the range (lowest, highest, both allowed) a policy's value of a limit must lie in, where
+    #: the check knows it (a rate: 0 to 1); every value must be finite in any case
+    limit_ranges: dict[str, tuple[float, float]] = field(default_factory=dict)
+    #: seconds the gate lets the check run in its own process before it is an ERROR (the
+    #: policy's ``[timeout_s]`` table overrides it)
+    timeout_s: float = 600.0
 
 
 @dataclass(frozen=True)
@@ -137,17 +143,69 @@ class Reporter:
 
 
 def run_check(check: Check, context: dict[str, Any]) -> CheckResult:
-    """Run a check; a crash becomes an ERROR result, never a pass."""
+    """Run a check in this process; a crash (any exception, ``SystemExit`` too) or anything but
+    a well-formed result of its own name becomes an ERROR result, never a pass."""
     import time
 
     start = time.perf_counter()
     try:
         result = check.run(context)
-    except Exception as exc:  # noqa: BLE001 - any crash is that check's ERROR
-        result = CheckResult(check.name, check.version, error=f"{type(exc).__name__}: {exc}",
-                             description=check.description)
+    except BaseException as exc:  # noqa: BLE001 - even sys.exit() in a check is that check's ERROR
+        result = error_result(check, raised_text(exc))
+    problem = result_problem(result, check.name)
+    if problem is not None:
+        result = error_result(check, problem)
     result.duration_s = round(time.perf_counter() - start, 4)
     return result
+
+
+def error_result(check: Check, error: str) -> CheckResult:
+    """The ERROR result of ``check`` that could not run to a verdict, saying why."""
+    return CheckResult(check.name, check.version, error=error, description=check.description)
+
+
+def raised_text(exc: BaseException) -> str:
+    """What a check raised, as an error message; a ``BaseException`` that is not an ``Exception``
+    (``SystemExit``, ``KeyboardInterrupt``) says that it tried to stop graspaudit."""
+    try:
+        text = f"{type(exc).__name__}: {exc}"
+    except BaseException:  # noqa: BLE001 - an exception whose text cannot be made says only its type
+        text = f"{type(exc).__name__} (its message could not be read)"
+    if not isinstance(exc, Exception):
+        text += " (the check tried to stop graspaudit; a check that stops the audit has shown nothing)"
+    return text
+
+
+def result_problem(value: Any, name: str) -> str | None:
+    """Why ``value`` is not a well-formed :class:`CheckResult` of the check named ``name``
+    (None when it is). The types must be exactly ours: a subclass could report any status."""
+    if type(value) is not CheckResult:
+        return f"the check returned {_type_text(value)}, not a CheckResult"
+    if value.check != name:
+        return (f"the check returned a result named {value.check!r}, not {name!r}: a check reports only "
+                "itself (a result under another check's name could stand in for that check)")
+    if value.error is not None and not isinstance(value.error, str):
+        return f"the check's result has an error that is {_type_text(value.error)}, not text"
+    if not isinstance(value.conditions, list):
+        return f"the check's conditions are {_type_text(value.conditions)}, not a list of Conditions"
+    for i, condition in enumerate(value.conditions, 1):
+        if type(condition) is not Condition:
+            return f"the check's condition {i} is {_type_text(condition)}, not a Condition"
+        if type(condition.status) is not Status:
+            return (f"the check's condition {condition.name!r} has the status {condition.status!r}, "
+                    "not a Status (PASS, WARN, FAIL or ERROR)")
+        if not isinstance(condition.name, str) or not isinstance(condition.required, bool):
+            return f"the check's condition {i} has a name that is not text or a required that is not true/false"
+    for key in ("metrics", "evidence"):
+        if not isinstance(getattr(value, key), dict):
+            return f"the check's {key} are {_type_text(getattr(value, key))}, not a mapping"
+    if not isinstance(value.pictures, list) or not all(type(p) is Picture for p in value.pictures):
+        return "the check's pictures are not a list of Pictures"
+    return None
+
+
+def _type_text(value: Any) -> str:
+    return "None" if value is None else f"a {type(value).__module__}.{type(value).__qualname__}"
 
 
 @dataclass

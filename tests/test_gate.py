@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import os
 import pickle
@@ -21,6 +22,8 @@ from graspaudit.results import Check, CheckResult, Condition, Status, report_sch
 from graspaudit.testing import plugin_registered, run_cli
 
 DEMO = bundled(BUNDLED_MODEL)
+#: a waiver date within the policy's horizon (365 days by default) whenever the tests run
+LIVE = (dt.date.today() + dt.timedelta(days=90)).isoformat()
 
 
 # ---------------------------------------------------------------- test checks, PASS to ERROR
@@ -201,16 +204,16 @@ expires = {expires}
 
 
 def test_a_live_waiver_turns_the_fail_into_a_warn_and_the_gate_passes(tmp_path, checks):
-    policy = write_policy(tmp_path, WAIVED.format(expires="2999-12-31"))
+    policy = write_policy(tmp_path, WAIVED.format(expires=LIVE))
     result, report = gate_json(tmp_path, policy)
     assert result.exit_code == ExitCode.OK, result.output
     assert report["verdict"] == "WARN"
     hazard, other = report["checks"][1]["conditions"]
     assert hazard["status"] == "WARN"
-    assert hazard["message"].startswith("waived until 2999-12-31: ticket SAFE-12: retrained model lands next sprint")
+    assert hazard["message"].startswith(f"waived until {LIVE}: ticket SAFE-12: retrained model lands next sprint")
     assert "was FAIL" in hazard["message"]
     assert other["status"] == "PASS" and other["message"] == ""
-    assert report["config"]["policy"]["waivers"][0]["expires"] == "2999-12-31"
+    assert report["config"]["policy"]["waivers"][0]["expires"] == LIVE
 
 
 def test_an_expired_waiver_waives_nothing_and_says_so(tmp_path, checks):
@@ -253,7 +256,7 @@ def test_bad_flag_values_are_one_line_errors(tmp_path, checks):
 
 
 def test_json_report_validates_and_records_inputs_and_policy(tmp_path, checks):
-    policy = write_policy(tmp_path, WAIVED.format(expires="2999-12-31"))
+    policy = write_policy(tmp_path, WAIVED.format(expires=LIVE))
     result, report = gate_json(tmp_path, policy)
     jsonschema.Draft202012Validator(report_schema()).validate(report)
     assert report["command"] == "graspaudit gate"

@@ -236,7 +236,7 @@ def test_every_policy_key_and_exit_code_is_documented():
     from graspaudit.policy import KEYS, WAIVER_KEYS
 
     text = DOC.read_text()
-    tables = {"limits": "`[limits.CHECK]`", "waivers": "`[[waivers]]`"}
+    tables = {"limits": "`[limits.CHECK]`", "waivers": "`[[waivers]]`", "timeout_s": "`[timeout_s]`"}
     for key in KEYS:
         assert tables.get(key, f"`{key}`") in text, key
     for key in WAIVER_KEYS:
@@ -251,6 +251,7 @@ def test_the_documented_example_policy_loads(tmp_path):
     assert policy.checks == ("file_safety", "backdoor_scan")
     assert policy.limits == {"backdoor_scan": {"susceptibility": 0.5}}
     assert policy.waivers[0].expires == dt.date(2027, 3, 31)
+    assert policy.max_waiver_days == 365 and policy.timeouts == {"backdoor_scan": 3600.0}
 
 
 def test_the_example_workflow_runs_the_gate_and_always_uploads():

@@ -31,7 +31,7 @@ def scan(model: Optional[Path] = typer.Argument(None, help="Model file (any form
          fit: Optional[str] = FIT, trust_model_code: bool = TRUST) -> None:
     """Scan a grasp model for a SEMBA-style backdoor: PASS, FAIL or INCONCLUSIVE (exit 0, 1, 5; 4 if the
     file is refused, with the report)."""
-    from graspaudit.cli.gate_commands import _write, report_writers
+    from graspaudit.reporting.writers import report_writers, write_report as _write
     from graspaudit.plugins import get_registry
 
     from graspaudit.cli.model_commands import BUNDLED_MODEL, bundled
