@@ -10,11 +10,15 @@ from graspaudit.modelfile import check_file, detect_format, load_model, sha256_f
 from graspaudit.models.registry import LoadOptions
 from graspaudit.plugins import get_registry
 
+#: what refused_globals lists for a refusal that names no global
+NO_GLOBAL = "<no global: the file's reading was refused>"
+
 
 def inspect_model_file(path: str | Path, options: LoadOptions | None = None
                        ) -> tuple[dict[str, Any], GraspauditError | None]:
     """Static facts first (format, hash, pickle globals), then what loading adds (contract,
-    parameters); a refusal or load error is returned beside whatever was learnt before it."""
+    parameters); a refusal or load error is returned beside whatever was learnt before it
+    (a file the format's own inspection refuses is not read a second time)."""
     info, _, error = inspect_and_load(path, options)
     return info, error
 
@@ -27,12 +31,15 @@ def inspect_and_load(path: str | Path, options: LoadOptions | None = None
     fmt = detect_format(path, registry)
     info: dict[str, Any] = {"path": str(path), "format": fmt.name, "sha256": sha256_file(path),
                             "size_bytes": path.stat().st_size}
-    if fmt.inspect is not None:
-        info.update(fmt.inspect(path, registry))
     try:
+        if fmt.inspect is not None:
+            info.update(fmt.inspect(path, registry))
         model = load_model(path, options or LoadOptions(), registry)
     except UnsafeModelError as exc:
-        info["refused_globals"] = sorted(set(info.get("refused_globals", []) + exc.globals))
+        # a refusal that names no global (an ambiguous archive, torch reading other weights) is
+        # still a refusal for whoever reads refused_globals (the gate's file_safety check)
+        named = exc.globals or [NO_GLOBAL]
+        info["refused_globals"] = sorted(set(info.get("refused_globals", []) + named))
         info["kind"] = "refused"
         info["error"] = exc.one_line()
         return info, None, exc

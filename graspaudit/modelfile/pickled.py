@@ -15,9 +15,10 @@ from typing import Any, Mapping
 import torch
 
 from graspaudit.contract import InputContract, modality_of
-from graspaudit.errors import BadInputError, ModelFormatError, UnsafeModelError
+from graspaudit.errors import BadInputError, ModelFormatError
 from graspaudit.modelfile.safepickle import (PickleContents, ModuleRecord, TRUST_HINT, is_legacy_pickle,
                                              load_torch_pickle, zip_data_pkl)
+from graspaudit.modelfile.torchcheck import check_same_weights
 from graspaudit.models.adapter import GraspModel, ModelSource
 from graspaudit.models.registry import Architecture, LoadOptions
 
@@ -47,7 +48,12 @@ def module_classes(registry: Any) -> frozenset[str]:
 
 
 def read(path: Path, registry: Any) -> PickleContents:
-    return load_torch_pickle(str(path), module_classes(registry))
+    """The file's contents by graspaudit's bounded reading, refused unless torch.load reads the
+    same tensors (graspaudit.modelfile.torchcheck)."""
+    classes = module_classes(registry)
+    contents = load_torch_pickle(str(path), classes)
+    check_same_weights(str(path), contents.obj, classes)
+    return contents
 
 
 def classify(obj: Any) -> str:
@@ -96,10 +102,8 @@ def load(path: Path, options: LoadOptions, registry: Any) -> GraspModel:
 
 
 def inspect(path: Path, registry: Any) -> dict[str, Any]:
-    try:
-        contents = read(path, registry)
-    except UnsafeModelError as exc:
-        return {"kind": "refused", "refused_globals": exc.globals, "error": exc.one_line()}
+    """What the file holds, read as :func:`load` reads it; a refusal raises."""
+    contents = read(path, registry)
     info: dict[str, Any] = {"kind": classify(contents.obj), "container": contents.container,
                             "pickle_globals": contents.globals}
     if isinstance(contents.obj, ModuleRecord):
