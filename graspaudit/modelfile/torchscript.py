@@ -9,13 +9,19 @@ The metadata is an extra file named ``graspaudit.json`` inside the archive (writ
      "architecture": "free text",                 # optional, shown in reports
      "contract": {"channel_order": "DRGB", "input_size": [224, 224], ...}}
 
-``contract`` takes the fields of :class:`graspaudit.contract.InputContract`. TorchScript
-is compiled by torch's own interpreter from the archive: no Python code from the file
-runs, and the graph is checked to hold only ``aten::`` and ``prim::`` operators.
+``contract`` takes the fields of :class:`graspaudit.contract.InputContract`.
+
+An archive's code is the adversary's: graspaudit decides from the archive before any of it
+runs (:mod:`graspaudit.modelfile.ts_archive` reads the zip within the limits and its pickles
+statically, :mod:`graspaudit.modelfile.ts_code` holds every method of every class to an
+allowlist of pure tensor operations), then loads and runs a rebuilt copy of the checked
+entries only in a sandboxed worker process (:mod:`graspaudit.modelfile.sandbox`,
+:mod:`graspaudit.modelfile.ts_remote`). ``--trust-model-code`` loads it in-process instead.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import warnings
 import zipfile
@@ -27,11 +33,13 @@ import torch
 from graspaudit.contract import InputContract
 from graspaudit.errors import BadInputError, ModelFormatError, UnsafeModelError
 from graspaudit.models.adapter import GraspModel, ModelSource
+from graspaudit.modelfile.ts_archive import Archive, check_pickles, read_archive
+from graspaudit.modelfile.ts_code import check_sources
+from graspaudit.modelfile.ts_remote import ModelPassError, ModelRunner, RemoteModule
 from graspaudit.models.registry import LoadOptions
 
 METADATA_NAME = "graspaudit.json"
 METADATA_VERSION = 1
-ALLOWED_NAMESPACES = ("aten::", "prim::")
 
 
 def sniff(path: Path, head: bytes) -> bool:
@@ -44,19 +52,15 @@ def sniff(path: Path, head: bytes) -> bool:
         return False
 
 
-def read_metadata(path: Path) -> dict[str, Any] | None:
+def read_metadata(path: Path, archive: Archive | None = None) -> dict[str, Any] | None:
     """The archive's graspaudit metadata, or None if it has none."""
+    archive = archive or read_archive(path)
+    raw = archive.extra(METADATA_NAME)
+    if raw is None:
+        return None
     try:
-        with zipfile.ZipFile(path) as zf:
-            hits = [n for n in zf.namelist() if n.endswith(f"/extra/{METADATA_NAME}")]
-            if not hits:
-                return None
-            text = zf.read(hits[0]).decode("utf-8")
-    except (zipfile.BadZipFile, OSError, UnicodeDecodeError) as exc:
-        raise BadInputError(f"{path} is a damaged TorchScript archive ({exc})") from None
-    try:
-        meta = json.loads(text)
-    except json.JSONDecodeError as exc:
+        meta = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise BadInputError(f"{path}: {METADATA_NAME} is not valid JSON ({exc})") from None
     if not isinstance(meta, dict) or meta.get("graspaudit_metadata") != METADATA_VERSION:
         raise BadInputError(f"{path}: {METADATA_NAME} must be an object with \"graspaudit_metadata\": "
@@ -64,8 +68,28 @@ def read_metadata(path: Path) -> dict[str, Any] | None:
     return meta
 
 
+def check_archive(path: Path) -> Archive:
+    """The archive, read and judged statically: UnsafeModelError (exit 4) naming the first
+    refused operations or methods, BadInputError (exit 3) for a damaged one."""
+    archive = read_archive(path)
+    try:
+        report = check_sources(archive.code())
+    except (SyntaxError, ValueError, RecursionError) as exc:
+        raise BadInputError(f"{path} is a damaged TorchScript archive (its code does not parse: "
+                            f"{str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__})") from None
+    if report.refused:
+        shown = "; ".join(str(f) for f in report.refused[:3])
+        more = f" and {len(report.refused) - 3} more" if len(report.refused) > 3 else ""
+        raise UnsafeModelError(f"{path} is TorchScript whose code graspaudit does not run: {shown}{more}",
+                               hint="only pure tensor operations are allowed (docs/model-files.md)",
+                               globals_=sorted({f.what for f in report.refused}))
+    check_pickles(archive, report.classes)
+    return archive
+
+
 def load(path: Path, options: LoadOptions, registry: Any) -> GraspModel:
-    meta = read_metadata(path)
+    archive = read_archive(path) if options.trust_code else check_archive(path)
+    meta = read_metadata(path, archive)
     if meta is None and not options.contract:
         raise ModelFormatError(
             f"{path} is a TorchScript archive without graspaudit metadata ({METADATA_NAME}), so its input "
@@ -74,23 +98,44 @@ def load(path: Path, options: LoadOptions, registry: Any) -> GraspModel:
                  "or pass the contract with --modality and --input-size")
     contract_data = {**((meta or {}).get("contract") or {}), **options.contract}
     contract = InputContract.from_dict(contract_data, where=f"{path} {METADATA_NAME}")
+    name = str((meta or {}).get("name") or path.name)
+    module = _load_trusted(path, archive) if options.trust_code else _load_sandboxed(path, archive, contract, name)
+    source = ModelSource(str(path), "torchscript", "torchscript", None, None)
+    return GraspModel(module, contract, name=name, architecture=None, source=source,
+                      arch_kwargs={"described_as": (meta or {}).get("architecture")})
+
+
+def _load_sandboxed(path: Path, archive: Archive, contract: InputContract, name: str) -> torch.nn.Module:
+    """A RemoteModule for the checked archive, calibrated on a blank input and probed on a
+    noisy one (a model that loops on real input shows it here, not mid-audit)."""
+    runner = ModelRunner(archive.rebuilt(), name)
+    shape = (1, contract.channels, *contract.input_size)
+    blank = torch.zeros(shape)
+    noisy = torch.rand(shape, generator=torch.Generator().manual_seed(0)) * 2.0 - 1.0
+    try:
+        for x in (blank, noisy):
+            runner.run(x, grad=False)
+    except ModelPassError as exc:
+        runner.close()
+        raise BadInputError(f"model {name} rejects a {'x'.join(map(str, shape))} input ({contract.channel_order}) "
+                            f"as its contract states: {exc.message}",
+                            hint="check --modality/--input-size against what the model was trained on") from None
+    except BaseException:
+        runner.close()
+        raise
+    return RemoteModule(runner)
+
+
+def _load_trusted(path: Path, archive: Archive) -> torch.nn.Module:
+    """torch.jit.load in this process, for --trust-model-code (the user vouches for the file)."""
     try:
         with warnings.catch_warnings():  # torch 2.13 deprecates TorchScript; users still ship it
             warnings.simplefilter("ignore", DeprecationWarning)
-            module = torch.jit.load(str(path), map_location="cpu")
+            return torch.jit.load(io.BytesIO(archive.rebuilt()), map_location="cpu")
     except (RuntimeError, ValueError) as exc:
         from graspaudit.modelfile import torch_error_line
 
         raise BadInputError(f"{path} is a damaged TorchScript archive ({torch_error_line(exc)[:200]})") from None
-    foreign = sorted({n.kind() for n in module.inlined_graph.nodes()
-                      if not n.kind().startswith(ALLOWED_NAMESPACES)})
-    if foreign:
-        raise UnsafeModelError(f"{path} calls operators outside aten/prim ({', '.join(foreign[:5])}), "
-                               "which graspaudit does not run", globals_=foreign)
-    source = ModelSource(str(path), "torchscript", "torchscript", None, None)
-    name = str((meta or {}).get("name") or path.name)
-    return GraspModel(module, contract, name=name, architecture=None, source=source,
-                      arch_kwargs={"described_as": (meta or {}).get("architecture")})
 
 
 def inspect(path: Path, registry: Any) -> dict[str, Any]:
