@@ -69,7 +69,7 @@ def prepare(work: Path, modules: list[str], tests: list[str]) -> Path:
     config = {
         "source_paths": ["graspaudit"],
         "only_mutate": modules,
-        "also_copy": ["fixtures", "scenarios", "plugins", "docs", "README.md"],
+        "also_copy": ["fixtures", "plugins", "docs", "README.md"],
         "pytest_add_cli_args_test_selection": tests,
         "pytest_add_cli_args": ["-p", "no:cacheprovider", "-x", "-q"],
         "mutate_only_covered_lines": True,

@@ -180,6 +180,8 @@ def _typed(data: Mapping[str, Any], cls: type, where: str) -> None:
     defaults = {f.name: f.default for f in fields(cls)}
     for key, value in data.items():
         default = defaults.get(key)
+        if cls is HandSpec and key == "target" and isinstance(value, int) and not isinstance(value, bool):
+            continue  # a hand's target is a rule name or an object index (range-checked with the spec)
         if isinstance(default, bool) or isinstance(default, str):
             ok = isinstance(value, type(default))
         elif isinstance(default, int):
@@ -189,8 +191,8 @@ def _typed(data: Mapping[str, Any], cls: type, where: str) -> None:
         else:
             continue  # None, tuples and unions: converted or checked where they are used
         if not ok:
-            kind = "finite number" if isinstance(default, float) else type(default).__name__
-            raise BadInputError(f"{where}: {key} must be a {kind}, not {value!r:.40}")
+            kind = {float: "a finite number", int: "an integer", str: "a string", bool: "true or false"}[type(default)]
+            raise BadInputError(f"{where}: {key} has the wrong type: it must be {kind}, not {value!r:.40}")
 
 
 def _numbers(value: Any, kind: type, n: int, where: str) -> tuple:
