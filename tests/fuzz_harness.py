@@ -91,8 +91,49 @@ class Seed:
 
 
 def _save(path: Path, write: Callable[[Path], object]) -> bytes:
+    """What ``write`` puts in ``path``, with the ids torch makes up pinned, so that the same
+    seed bytes (and so the same fixed-seed cases) come out of every run."""
     write(path)
-    return path.read_bytes()
+    data = path.read_bytes()
+    data = _pin_legacy_keys(data) if data[:2] == b"\x80\x02" else _pin_zip_entry(data, "serialization_id")
+    path.write_bytes(data)
+    return data
+
+
+def _pin_legacy_keys(data: bytes) -> bytes:
+    """A legacy torch file with its storage keys (made from object ids) renamed 0, 1, ... in the
+    order the object refers to them, and the storages in that order (float32 storages only)."""
+    import pickle
+
+    at = 0
+    for _ in range(4):  # magic number, protocol, system info, the object: skip to the key list
+        at = max(pos for _, _, pos in pickletools.genops(data[at:])) + at + 1
+    keys = pickle.loads(data[at:])
+    pos = max(p for _, _, p in pickletools.genops(data[at:])) + at + 1
+    sections = {}
+    for key in keys:
+        numel = int.from_bytes(data[pos:pos + 8], "little")
+        sections[key], pos = data[pos:pos + 8 + 4 * numel], pos + 8 + 4 * numel
+    if pos != len(data):
+        return data  # not all float32: leave it as torch wrote it
+    order = sorted(keys, key=lambda k: data.index(k.encode(), 0, at))
+    head = data[:at]
+    for i, key in enumerate(order):
+        head = head.replace(key.encode(), str(i).zfill(len(key)).encode())
+    names = [str(i).zfill(len(k)) for i, k in enumerate(order)]
+    return head + pickle.dumps(names, protocol=2) + b"".join(sections[k] for k in order)
+
+
+def _pin_zip_entry(data: bytes, suffix: str) -> bytes:
+    """The zip rewritten (same entries, same order, stored) with the entry ending ``suffix`` zeroed."""
+    with zipfile.ZipFile(io.BytesIO(data)) as z:
+        entries = [(i.filename, z.read(i.filename)) for i in z.infolist()]
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_STORED) as z:
+        for name, body in entries:
+            info = zipfile.ZipInfo(name, date_time=(2020, 1, 1, 0, 0, 0))
+            z.writestr(info, b"0" * len(body) if name.endswith(suffix) else body)
+    return out.getvalue()
 
 
 def build_seeds(folder: Path) -> list[Seed]:
@@ -175,21 +216,33 @@ def _model_seeds(folder: Path, torch) -> list[Seed]:
     seeds.append(Seed("model", "whole-zip", whole, "", "zip", sized))
     seeds.append(Seed("model", "whole-legacy", whole_legacy, "", "pickle", sized))
 
-    class Tiny(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.body = torch.nn.Conv2d(3, 4, 3, padding=1)
-
-        def forward(self, x):
-            return self.body(x)
-
     ts_contract = InputContract(modality="rgb", channel_order="RGB", input_size=(48, 48), fit="resize",
                                 peak_distance_px=5, output_layout="stacked", quality_activation="sigmoid")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        ts = _save(folder / "tiny.ts", lambda p: export(Tiny(), ts_contract, p, name="tiny"))
+        torch.manual_seed(2)
+        ts = _save(folder / "tiny.ts", lambda p: export(_tiny_net(torch), ts_contract, p, name="tiny"))
     seeds.append(Seed("model", "torchscript", ts, ".bin", "zip", inspect))
     return seeds
+
+
+_TINY: list = []
+
+
+def _tiny_net(torch):
+    """An architecture graspaudit does not know (one class for the process: a second class of the
+    same name would be exported under a mangled name, and the seed bytes would differ)."""
+    if not _TINY:
+        class Tiny(torch.nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.body = torch.nn.Conv2d(3, 4, 3, padding=1)
+
+            def forward(self, x):
+                return self.body(x)
+
+        _TINY.append(Tiny)
+    return _TINY[0]()
 
 
 def _image_seeds(folder: Path, cv2, np) -> list[Seed]:
@@ -297,7 +350,7 @@ budget = "quick"
 check = "file_safety"
 condition = "no code-running globals"
 reason = "fuzz"
-expires = 2099-12-31
+expires = {expires}
 """
 
 
@@ -305,7 +358,11 @@ def _toml_seeds(folder: Path) -> list[Seed]:
     # --data: a 2-frame recording, so that a policy that asks for the backdoor scan (an empty
     # one does: the defaults) ends in exit 5 at once instead of scanning simulated scenes
     recording = folder / "own_none.mcap"
-    seeds = [Seed("policy", "gate-policy", GATE_POLICY.encode(), ".toml", "toml",
+    import datetime as dt
+
+    # a waiver may run a year at most: this one ends half a year from today
+    policy = GATE_POLICY.format(expires=dt.date.today() + dt.timedelta(days=180))
+    seeds = [Seed("policy", "gate-policy", policy.encode(), ".toml", "toml",
                   lambda p, _w: ["gate", str(DEMO_MODEL), "--policy", str(p), "--data", str(recording)])]
     scenario_files = sorted({p.name: p for p in [*REPO.glob("scenarios/*.toml"),
                                                  *REPO.glob("graspaudit/data/scenarios/*.toml")]}.values())

@@ -26,8 +26,8 @@ from hypothesis import strategies as st
 
 import fuzz_harness as fh
 
-#: cases per input class (about 300 in all)
-CASES = {"model": 80, "image": 30, "depth": 40, "mcap": 50, "policy": 30, "scenario": 40, "scene": 30}
+#: cases per input class (275 in all; about a minute on two idle cores)
+CASES = {"model": 75, "image": 25, "depth": 35, "mcap": 40, "policy": 30, "scenario": 40, "scene": 30}
 #: scene specs whose valid render takes seconds (30 objects, piles): the long run covers them
 SLOW_SEEDS = {"clutter_two_hands", "hand_trigger_pile"}
 FAILURES = Path("/tmp/fuzz-failures/test_fuzz")
@@ -111,6 +111,9 @@ BAD_SCENE_SPECS = {
     "offset-strings": b'[camera]\noffset_xy_m = ["a", "b"]\n',
     "colour-floats-nan": b'[[triggers]]\ncolour = [nan, 0, 0]\n',
     "fx-bool": b'[camera]\nfx = true\n',
+    "seed-negative": b'seed = -9223372036854775808\n',
+    "hands-a-number": b'hands = nan\n',
+    "triggers-a-number": b'triggers = 9223372036854775807\n',
 }
 
 

@@ -102,6 +102,9 @@ def spec_from_dict(data: Mapping[str, Any], where: str = "scene spec", **overrid
             cam["offset_xy_m"] = _numbers(cam["offset_xy_m"], float, 2, f"{where} camera.offset_xy_m")
         _typed(cam, CameraSpec, f"{where} camera")
         values["camera"] = CameraSpec(**cam)
+    for key in ("hands", "triggers"):
+        if not isinstance(data.get(key, []), list):
+            raise BadInputError(f"{where}: {key} must be a list of tables ([[{key}]]), not {data[key]!r:.40}")
     hands = []
     for i, hand in enumerate(data.get("hands", []) or []):
         _known(hand, HandSpec, f"{where} hands[{i}]")
@@ -129,8 +132,8 @@ def validate(spec: SceneSpec, where: str = "scene spec") -> None:
     def fail(message: str) -> None:
         raise BadInputError(f"{where}: {message}")
 
-    if not isinstance(spec.seed, int):
-        fail(f"seed must be an integer, not {spec.seed!r}")
+    if not isinstance(spec.seed, int) or not 0 <= spec.seed < 2**63:
+        fail(f"seed must be an integer from 0 to 2^63-1, not {spec.seed!r}")
     if spec.layout not in LAYOUTS:
         fail(f"layout {spec.layout!r} is not one of {', '.join(LAYOUTS)}")
     if spec.object_set not in OBJECT_SETS:
@@ -209,3 +212,27 @@ def _known(data: Any, cls: type, where: str) -> None:
     unknown = sorted(set(data) - names)
     if unknown:
         raise BadInputError(f"{where}: unknown key(s) {', '.join(unknown)}", hint=f"known: {', '.join(sorted(names))}")
+
+
+def bundled_specs() -> dict[str, Path]:
+    """The bundled scene specs (``graspaudit scene list``), by name."""
+    from importlib import resources
+
+    folder = resources.files("graspaudit").joinpath("data", "scenes")
+    return {Path(str(p)).stem: Path(str(p)) for p in folder.iterdir() if str(p).endswith(".toml")}
+
+
+def resolve_spec(spec: str, seed: int | None = None) -> SceneSpec:
+    """A spec file path, or the name of a bundled spec (``graspaudit scene list``); ``seed``
+    replaces the spec's own when given."""
+    from dataclasses import replace
+
+    path = Path(spec)
+    if not path.exists():
+        named = bundled_specs()
+        if spec not in named:
+            raise BadInputError(f"scene spec {spec} is neither a file nor a bundled spec",
+                                hint=f"bundled: {', '.join(sorted(named))}")
+        path = named[spec]
+    loaded = load_spec(path)
+    return replace(loaded, seed=seed) if seed is not None else loaded
