@@ -294,7 +294,23 @@ def _legacy_cases(marker: Path) -> list[tuple[str, bytes, int, str]]:
     cases.append(("legacy-view-redeclared", legacy_file({"a": tensor_ref(v1, 0, (2,), (1,)),
                                                          "b": tensor_ref(v2, 0, (2,), (1,))}, weights), 4, "twice"))
     cases.append(("legacy-keys-missing", legacy_file(state, weights, keys=[]), 4, "storage list"))
+    cases.append(("legacy-tar-polyglot", tar_polyglot(), 4, "tar archive"))
     return cases
+
+
+def tar_polyglot() -> bytes:
+    """A legacy torch pickle (magic, protocol, {}, an empty state, no storages) whose first 512
+    bytes are also a valid tar header: torch.load tries the tar format first."""
+    head = pickle.dumps(LEGACY_MAGIC, protocol=2) + pickle.dumps(1001, protocol=2) + b"\x80\x02}."
+    head += b"\x80\x02X" + struct.pack("<I", 512 - len(head) - 7)
+    block = bytearray(head.ljust(512, b"\0"))
+    for start, value in ((100, b"0000644"), (108, b"0000000"), (116, b"0000000"), (124, b"00000000000"),
+                         (136, b"00000000000"), (257, b"ustar\x0000")):
+        block[start:start + len(value)] = value
+    block[156:157] = b"0"
+    block[148:156] = b" " * 8
+    block[148:155] = b"%06o\0" % sum(block)
+    return bytes(block) + b"0}." + pickle.dumps([], protocol=2)
 
 
 def build(out_dir: Path, marker: Path) -> list[HostileCase]:

@@ -122,11 +122,12 @@ def test_a_raised_limit_lets_the_nested_file_through_to_the_next_check(corpus):
 
 
 def test_pickle_globals_is_one_bounded_pass():
-    bomb = b"\x80\x02" + b"N0" * 3_000_000 + b"N."
-    with pytest.raises(LimitExceeded) as info:
-        pickle_globals(bomb)
+    bomb = b"\x80\x02" + b"N0" * 600_000 + b"N."
+    with limits_overridden(pickle_opcodes=1_000_000):
+        with pytest.raises(LimitExceeded) as info:
+            pickle_globals(bomb)
     assert info.value.limit == "pickle_opcodes"
-    with limits_overridden(pickle_opcodes=7_000_000):
+    with limits_overridden(pickle_opcodes=1_300_000):
         assert pickle_globals(bomb) == []
 
 
@@ -293,3 +294,23 @@ def test_legacy_reader_lists_the_globals_of_every_pickle(tmp_path):
     contents = read(path, get_registry())
     assert contents.globals == ["collections.OrderedDict", "torch.FloatStorage", "torch._utils._rebuild_tensor_v2"]
     assert torch.equal(contents.obj["w"], torch.arange(4.0))
+
+
+def test_a_legacy_pickle_that_is_also_a_tar_archive_is_refused(tmp_path):
+    """torch.load reads a file as the old tar format first; graspaudit would read the pickles."""
+    path = tmp_path / "polyglot.pt"
+    path.write_bytes(hp.tar_polyglot())
+    with pytest.raises(RuntimeError, match="tar"):  # positive control: torch takes it for a tar archive
+        torch.load(path, map_location="cpu", weights_only=True)
+    assert safepickle._load_legacy.__name__ and zipfile.is_zipfile(path) is False
+    with pytest.raises(UnsafeModelError, match="tar archive"):
+        read(path, get_registry())
+
+
+def test_a_state_dict_that_is_also_a_torchscript_archive_is_refused(tmp_path):
+    """torch.load(weights_only=False) hands an archive with constants.pkl to torch.jit.load."""
+    entries = hp.torch_zip_entries(hp.CLEAN)
+    path = tmp_path / "twin.pt"
+    path.write_bytes(hp.raw_zip(entries + [(b"archive/constants.pkl", pickle.dumps(()), {})]))
+    with pytest.raises(UnsafeModelError, match="TorchScript"):
+        read(path, get_registry())

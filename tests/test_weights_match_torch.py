@@ -15,6 +15,7 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
+import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -24,6 +25,7 @@ from graspaudit.errors import GraspauditError
 from graspaudit.modelfile.pickled import read
 from graspaudit.plugins import get_registry
 
+pytestmark = pytest.mark.filterwarnings("ignore:Detected pickle protocol")
 PROFILE = settings(max_examples=150, derandomize=True, deadline=None, database=None,
                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                           HealthCheck.function_scoped_fixture])
@@ -185,11 +187,11 @@ def zip_damage(draw, entries: list[tuple[bytes, bytes, dict]]) -> bytes:
 
 
 @PROFILE
-@given(obj=checkpoints(), legacy=st.booleans(), damage=st.data())
-def test_graspaudit_reads_what_torch_reads(tmp_path_factory, obj, legacy, damage):
+@given(obj=checkpoints(), legacy=st.booleans(), protocol=st.sampled_from([2, 2, 4, 5]), damage=st.data())
+def test_graspaudit_reads_what_torch_reads(tmp_path_factory, obj, legacy, protocol, damage):
     folder = tmp_path_factory.mktemp("prop")
     path = folder / "model.pt"
-    torch.save(obj, path, _use_new_zipfile_serialization=not legacy)
+    torch.save(obj, path, _use_new_zipfile_serialization=not legacy, pickle_protocol=protocol)
     check(path, untouched=True)
     if not damage.draw(st.booleans()):
         return
@@ -205,6 +207,28 @@ def test_graspaudit_reads_what_torch_reads(tmp_path_factory, obj, legacy, damage
     bad = folder / "damaged.pt"
     bad.write_bytes(raw)
     check(bad, untouched=False)
+
+
+@settings(PROFILE, max_examples=30)
+@given(layers=st.lists(st.tuples(st.integers(1, 4), st.integers(1, 3), st.booleans()), min_size=1, max_size=3),
+       legacy=st.booleans(), seed=st.integers(0, 999))
+def test_whole_model_pickles_give_the_modules_own_weights(tmp_path_factory, layers, legacy, seed):
+    """torch.save(net) of torch.nn layers: the recorded state dict is the module's, bit for bit."""
+    torch.manual_seed(seed)
+    modules, channels = [], 2
+    for out, kernel, norm in layers:
+        modules.append(torch.nn.Conv2d(channels, out, kernel))
+        if norm:
+            modules.append(torch.nn.BatchNorm2d(out))
+            modules[-1].running_mean.uniform_()
+        modules.append(torch.nn.ReLU())
+        channels = out
+    net = torch.nn.Sequential(*modules)
+    path = tmp_path_factory.mktemp("whole") / "net.pt"
+    torch.save(net, path, _use_new_zipfile_serialization=not legacy)
+    record, refusal = graspaudit_reading(path)
+    assert refusal is None, refusal.one_line()
+    assert_same(dict(record.state_dict()), dict(net.state_dict()))
 
 
 @st.composite

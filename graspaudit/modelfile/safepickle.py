@@ -394,6 +394,9 @@ def _load_zip(path: str, module_classes: frozenset[str]) -> PickleContents:
         with TorchZip(path) as archive:
             if not archive.has("data.pkl"):
                 raise BadInputError(f"{path} is a zip archive but not a torch model file (no data.pkl)")
+            if archive.has("constants.pkl"):  # torch.load hands such a file to torch.jit.load
+                raise UnsafeModelError(f"{path} is a TorchScript archive too (it has constants.pkl): torch.load "
+                                       "would load its code, not the pickle graspaudit reads", hint=AMBIGUOUS_HINT)
             if archive.has("byteorder") and archive.read("byteorder") != b"little":
                 raise BadInputError(f"{path} was saved big-endian; graspaudit reads little-endian files only")
             data = archive.read("data.pkl", watch=OpcodeCounter(path).feed)
