@@ -179,7 +179,8 @@ def os_system_pickle(marker: Path) -> bytes:
 
 
 def lying_size(source: Path, path: Path, entry_suffix: str, declared: int) -> Path:
-    """A copy of ``source`` whose central directory says entry ``*entry_suffix`` inflates to ``declared`` bytes."""
+    """A copy of ``source`` whose central directory says its first entry named ``*entry_suffix``
+    inflates to ``declared`` bytes."""
     data = bytearray(source.read_bytes())
     end = data.rfind(b"PK\x05\x06")
     count, size, offset = struct.unpack_from("<HII", data, end + 10)
@@ -189,6 +190,7 @@ def lying_size(source: Path, path: Path, entry_suffix: str, declared: int) -> Pa
         name = bytes(data[pos + 46:pos + 46 + name_len]).decode()
         if name.endswith(entry_suffix):
             struct.pack_into("<I", data, pos + 24, declared)
+            break
         pos += 46 + name_len + extra_len + comment_len
     path.write_bytes(bytes(data))
     return path
@@ -215,7 +217,7 @@ def build(out_dir: Path, marker: Path) -> list[HostileCase]:
     duplicate = edit_entries(clean, out_dir / "ts-duplicate-code-entry.pt", {}, extra=[(
         "code/__torch__/torch/nn/modules/conv.py", b"class Conv2d(Module):\n  pass\n")])
     cases.append(HostileCase("ts-duplicate-code-entry", ["inspect", str(duplicate)], 3, says="share a name"))
-    bomb = lying_size(clean, out_dir / "ts-code-declares-600MB.pt", "/conv.py", 600 << 20)
+    bomb = lying_size(clean, out_dir / "ts-code-declares-600MB.pt", ".py", 600 << 20)
     cases.append(HostileCase("ts-code-declares-600MB", ["inspect", str(bomb)], 3, bomb=True, says="zip_entry_bytes"))
     return cases
 

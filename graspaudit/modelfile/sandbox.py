@@ -139,7 +139,9 @@ def confine(memory_bytes: int) -> int:
     resource.setrlimit(resource.RLIMIT_FSIZE, (0, 0))
     ceiling = _vm_bytes() + memory_bytes
     for limit in (resource.RLIMIT_AS, resource.RLIMIT_DATA):
-        resource.setrlimit(limit, (ceiling, ceiling))
+        _soft, hard = resource.getrlimit(limit)  # a caller's own ceiling may be lower still
+        below = ceiling if hard == resource.RLIM_INFINITY else min(ceiling, hard)
+        resource.setrlimit(limit, (below, below))
     return _landlock_deny_all(install_dirs())
 
 
@@ -147,7 +149,7 @@ def set_cpu_budget(seconds: float) -> None:
     """Let this process use ``seconds`` more CPU seconds before the kernel stops it (SIGXCPU)."""
     used = time.process_time()
     _soft, hard = resource.getrlimit(resource.RLIMIT_CPU)
-    soft = int(math.ceil(used + max(seconds, 1.0)))
+    soft = max(int(used + seconds), int(used) + 1)  # whole seconds: the kernel counts no finer
     if hard != resource.RLIM_INFINITY:
         soft = min(soft, hard)
     resource.setrlimit(resource.RLIMIT_CPU, (soft, hard))
