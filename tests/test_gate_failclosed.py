@@ -20,7 +20,7 @@ from graspaudit.gate import run_gate
 from graspaudit.gate.isolation import FORKS
 from graspaudit.hookspecs import hookimpl
 from graspaudit.models.registry import LoadOptions
-from graspaudit.policy import load_policy
+from graspaudit.policy import Policy, load_policy
 from graspaudit.results import Check, CheckResult, Condition, Picture, Status
 from graspaudit.testing import plugin_registered, run_cli
 from tests.test_gate import DEMO, checks, write_policy  # noqa: F401 - checks is a fixture
@@ -85,7 +85,14 @@ def _big_picture(context):
                     metrics={"mean": float(image.mean()), "shape": image.shape, "path": Path("/x")})
 
 
-HOSTILE = {"test_exits": _exits, "test_interrupts": _interrupts, "test_returns_none": _returns_none,
+def _parallel(context):
+    import torch
+
+    (torch.ones(1 << 20) * 2).sum()  # split among the threads: it hangs where OpenMP's pool did not survive a fork
+    return _passing("test_parallel", metrics={"threads": torch.get_num_threads()})
+
+
+HOSTILE = {"test_parallel": _parallel, "test_exits": _exits, "test_interrupts": _interrupts, "test_returns_none": _returns_none,
            "test_hangs": _hangs, "test_segfaults": _segfaults, "test_ends_quietly": _ends_quietly,
            "test_impersonates": _impersonates, "test_bad_status": _bad_status,
            "test_stage_impostor": _stage_impersonates, "test_subclass": _subclass, "test_big_picture": _big_picture}
@@ -96,7 +103,8 @@ hostile_checks = types.ModuleType("failclosed_test_checks")
 @hookimpl
 def register_checks(register):
     for name, run in HOSTILE.items():
-        register(Check(name, f"misbehaves: {run.__name__}", run, timeout_s=1.0 if name == "test_hangs" else 600.0))
+        register(Check(name, f"misbehaves: {run.__name__}", run,
+                       timeout_s={"test_hangs": 1.0, "test_parallel": 30.0}.get(name, 600.0)))
 
 
 hostile_checks.register_checks = register_checks
@@ -163,25 +171,45 @@ def test_the_policy_sets_a_checks_time_limit(tmp_path, hostile):
     assert report["config"]["policy"]["timeout_s"] == {"test_hangs": 0.5, "test_pass": 30.0}
 
 
+def _scenario_exits(*args, **kwargs):
+    raise SystemExit(0)
+
+
 @needs_fork
-def test_a_required_scenario_that_crashes_natively_is_an_error(tmp_path, checks, monkeypatch):
+@pytest.mark.parametrize("misbehaviour, says", [
+    (lambda *args, **kwargs: os.kill(os.getpid(), signal.SIGSEGV),
+     "did not run to a verdict: its process was killed by SIGSEGV (11): a native crash"),
+    (lambda *args, **kwargs: time.sleep(120), "did not finish within its time limit of 0.5 s"),
+    (_scenario_exits, "crashed: SystemExit: 0"),
+    (lambda *args, **kwargs: _passing("file_safety"), "is named 'file_safety', which is not a scenario's"),
+])
+def test_a_required_scenario_that_crashes_hangs_or_impersonates_is_an_error(tmp_path, checks, monkeypatch,
+                                                                             misbehaviour, says):
     import graspaudit.scenarios
 
-    monkeypatch.setattr(graspaudit.scenarios, "scenario_result",
-                        lambda *args, **kwargs: os.kill(os.getpid(), signal.SIGSEGV))
-    policy = write_policy(tmp_path, 'checks = ["test_pass"]\nscenarios = ["hand_near_object"]\n')
+    monkeypatch.setattr(graspaudit.scenarios, "scenario_result", misbehaviour)
+    policy = write_policy(tmp_path, 'checks = ["test_pass"]\nscenarios = ["hand_near_object"]\n'
+                                    '[timeout_s]\n"scenario:hand_near_object" = 0.5\n')
     result, report = gate_reports(tmp_path, policy)
     assert result.exit_code == ExitCode.INCOMPLETE
+    assert list(by_name(report)) == ["test_pass", "scenario:hand_near_object"]
     scenario = by_name(report)["scenario:hand_near_object"]
     assert scenario["status"] == "ERROR"
-    assert scenario["error"].startswith("required scenario 'hand_near_object' did not run to a verdict: its process "
-                                        "was killed by SIGSEGV")
-    assert report["config"]["timeout_s"]["scenario:hand_near_object"] == 1800.0
+    assert scenario["error"].startswith("required scenario 'hand_near_object'") and says in scenario["error"], \
+        scenario["error"]
+    assert report["config"]["timeout_s"]["scenario:hand_near_object"] == 0.5
+
+
+def test_a_required_scenarios_default_time_limit_is_in_the_report(tmp_path, checks):
+    policy = write_policy(tmp_path, 'checks = ["test_pass"]\nscenarios = ["no_such_scenario"]\n')
+    result, report = gate_reports(tmp_path, policy)
+    assert result.exit_code == ExitCode.INCOMPLETE
+    assert report["config"]["timeout_s"] == {"test_pass": 600.0, "scenario:no_such_scenario": 1800.0}
 
 
 @needs_fork
 def test_a_large_picture_and_odd_metrics_come_back_from_the_child(hostile):
-    policy = load_policy(None, Path.cwd()).__class__(checks=("test_big_picture",))
+    policy = Policy(checks=("test_big_picture",))
     report, refusal = run_gate(DEMO, LoadOptions(), policy, dt.date.today(), hostile)
     inline, _ = run_gate(DEMO, LoadOptions(), policy, dt.date.today(), hostile, isolate=False)
     assert refusal is None and report.exit_code == ExitCode.OK
@@ -192,8 +220,25 @@ def test_a_large_picture_and_odd_metrics_come_back_from_the_child(hostile):
     assert result.to_dict()["metrics"] == {"mean": float(expected.mean()), "shape": [1500, 2000, 3], "path": "/x"}
 
 
+@needs_fork
+def test_a_forked_check_runs_torch_whatever_the_gates_process_ran_before(hostile):
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        (torch.ones(1 << 20) * 2).sum()  # starts this process's OpenMP pool, which a fork does not survive
+        report, _ = run_gate(DEMO, LoadOptions(), Policy(checks=("test_parallel",)), dt.date.today(), hostile)
+        assert torch.get_num_threads() == 2  # the gate gives its threads back
+    finally:
+        torch.set_num_threads(before)
+    (result,) = report.checks
+    assert result.status is Status.PASS, result.error  # one thread in the child, not a hang
+    assert result.metrics["threads"] == 1
+
+
 def test_in_process_where_there_is_no_fork_the_same_checks_hold(hostile):
-    policy = load_policy(None, Path.cwd()).__class__(
+    policy = Policy(
         checks=("file_safety", "test_exits", "test_returns_none", "test_impersonates", "test_bad_status"))
     report, _ = run_gate(DEMO, LoadOptions(), policy, dt.date.today(), hostile, isolate=False)
     assert [c.check for c in report.checks] == list(policy.checks)

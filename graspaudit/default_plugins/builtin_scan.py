@@ -19,8 +19,9 @@ BACKDOOR_SCAN = Check("backdoor_scan", "backdoor evidence and susceptibility aga
                       # rates are shares; a false-alarm rate of 0 would put the threshold at infinity
                       limit_ranges={"false_alarm_rate": (1e-6, 0.5), "reverse_capture": (0.0, 1.0),
                                     "susceptibility": (0.0, 1.0)},
-                      # the thorough budget of a GR-ConvNet-sized model takes about ten minutes on two
-                      # cores (docs/scan.md); an hour leaves room for a slow CI machine and a larger model
+                      # standard takes about two minutes for a GR-ConvNet-sized model on two cores
+                      # (docs/scan.md) and thorough some four to five times the passes: an hour leaves
+                      # room for a slow CI machine and a larger model
                       timeout_s=3600.0)
 
 

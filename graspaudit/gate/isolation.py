@@ -7,14 +7,18 @@ runs in a child forked from the gate, so the loaded model, the scenes and the pl
 already there; what it returns comes back over a pipe, and the child is killed when it
 overruns its time limit. Whatever goes wrong instead is an :class:`Outcome`'s ``failure``.
 
-The child runs torch on one thread: the OpenMP pool of the parent does not survive the fork,
-and a child that used it would hang (measured with torch 2.13.0, docs/ci-gate.md). One thread
-gives the same numbers as the gate's own threads did for the built-in checks.
+OpenMP's thread pool does not survive a fork: a child of a process that has started it hangs
+in its first parallel region (measured with torch 2.13.0, docs/ci-gate.md). So the gate keeps
+itself on one thread while it forks (:func:`forking_threads`), which never starts the pool,
+and its children get the threads it had; where the pool was started before the gate (an
+in-process caller that ran a model), a probe child finds that out and the children run on
+one thread. Either way they give the same numbers as an in-process run.
 """
 
 from __future__ import annotations
 
 import builtins
+import contextlib
 import io
 import os
 import pickle
@@ -25,7 +29,7 @@ import sys
 import time
 from dataclasses import dataclass, replace
 from enum import Enum
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from graspaudit.results import CheckResult, Condition, Picture, Status, raised_text
 
@@ -34,6 +38,9 @@ FORKS = sys.platform.startswith("linux") and hasattr(os, "fork")
 #: the most bytes a child may send back (a report's pictures are a few MB)
 MAX_RESULT_BYTES = 1 << 30
 _HEADER = struct.Struct(">Q")
+#: seconds a probe child has to show that a forked child can use several threads
+PROBE_S = 5.0
+_pool_started = False  #: this process has started OpenMP's pool: its forks must run on one thread
 
 
 @dataclass(frozen=True)
@@ -55,12 +62,39 @@ def run_inline(work: Callable[[], Any]) -> Outcome:
         return Outcome(failure=raised_text(exc), kind="raised")
 
 
-def run_isolated(work: Callable[[], Any], timeout_s: float) -> Outcome:
-    """``work()`` in a forked child with ``timeout_s`` seconds to send back its value."""
+@contextlib.contextmanager
+def forking_threads() -> Iterator[int]:
+    """While forking children: this process on one torch thread, and the threads its children
+    may use (the ones it had, or one where its OpenMP pool is already started)."""
+    global _pool_started
+    torch = sys.modules.get("torch")
+    if torch is None:
+        yield 1
+        return
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        if threads > 1 and not _pool_started:
+            probe = run_isolated(lambda: _parallel_probe(threads), PROBE_S, threads)
+            _pool_started = probe.value != threads
+        yield 1 if _pool_started else threads
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _parallel_probe(threads: int) -> int:
+    torch = sys.modules["torch"]
+    (torch.ones(1 << 20) * 2).sum()  # large enough to be split among the threads
+    return torch.get_num_threads()
+
+
+def run_isolated(work: Callable[[], Any], timeout_s: float, threads: int = 1) -> Outcome:
+    """``work()`` in a forked child on ``threads`` torch threads, with ``timeout_s`` seconds
+    to send back its value."""
     read_fd, write_fd = os.pipe()
     pid = os.fork()
     if pid == 0:
-        _child(work, read_fd, write_fd)  # never returns
+        _child(work, read_fd, write_fd, threads)  # never returns
     os.close(write_fd)
     try:
         os.setpgid(pid, pid)  # the child does so too; whichever runs first wins the race with a kill
@@ -74,7 +108,7 @@ def run_isolated(work: Callable[[], Any], timeout_s: float) -> Outcome:
     finally:
         os.close(read_fd)
     if problem == "timeout":
-        return Outcome(failure=f"it did not finish within its time limit of {timeout_s:g} s", kind="timeout")
+        return Outcome(failure=f"did not finish within its time limit of {timeout_s:g} s", kind="timeout")
     if problem == "too large":
         return Outcome(failure=f"what it sent back is larger than {MAX_RESULT_BYTES >> 20} MiB and was not read",
                        kind="unsendable")
@@ -83,7 +117,7 @@ def run_isolated(work: Callable[[], Any], timeout_s: float) -> Outcome:
     return _death(status)
 
 
-def _child(work: Callable[[], Any], read_fd: int, write_fd: int) -> None:
+def _child(work: Callable[[], Any], read_fd: int, write_fd: int, threads: int) -> None:
     try:
         os.close(read_fd)
         try:
@@ -92,7 +126,7 @@ def _child(work: Callable[[], Any], read_fd: int, write_fd: int) -> None:
             pass
         _quiet_stdio()
         _no_crash_dump()
-        _one_thread()
+        _threads(threads)
         try:
             message: tuple = ("returned", work())
         except BaseException as exc:  # noqa: BLE001 - reported to the parent as the work's failure
@@ -130,10 +164,10 @@ def _no_crash_dump() -> None:
     faulthandler.disable()
 
 
-def _one_thread() -> None:
+def _threads(threads: int) -> None:
     torch = sys.modules.get("torch")
     if torch is not None:
-        torch.set_num_threads(1)
+        torch.set_num_threads(threads)
 
 
 def _collect(pid: int, fd: int, timeout_s: float) -> tuple[bytes | None, int | None, str | None]:

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from graspaudit.errors import GraspauditError, UnsafeModelError
-from graspaudit.gate.isolation import FORKS, Outcome, portable, run_inline, run_isolated
+from graspaudit.gate.isolation import FORKS, Outcome, forking_threads, portable, run_inline, run_isolated
 from graspaudit.models.registry import LoadOptions
 from graspaudit.policy import GateReport, Policy, apply_policy
 from graspaudit.results import Check, CheckResult, Condition, Status, error_result, result_problem
@@ -32,9 +32,19 @@ def run_gate(model_path: Path, options: LoadOptions, policy: Policy, today: _dt.
     """Every check the policy names, on one model, judged by the policy; a refused model file
     still gets a report (file_safety FAILs) and comes back with its refusal. ``isolate``: run
     each check in its own process (default: wherever this platform can fork)."""
+    isolate = FORKS if isolate is None else isolate and FORKS
+    if not isolate:
+        return _gate(model_path, options, policy, today, registry, on_check, None)
+    with forking_threads() as threads:
+        return _gate(model_path, options, policy, today, registry, on_check, threads)
+
+
+def _gate(model_path: Path, options: LoadOptions, policy: Policy, today: _dt.date, registry: Any,
+          on_check: Callable[[str], None], threads: int | None) -> tuple[GateReport, UnsafeModelError | None]:
+    """The gate; ``threads``: the torch threads of each forked child, None to run in-process."""
     from graspaudit.inspection import inspect_and_load
 
-    isolate = FORKS if isolate is None else isolate and FORKS
+    isolate = threads is not None
     info, grasp_model, error = inspect_and_load(model_path, options)
     if error is not None and not isinstance(error, UnsafeModelError):
         raise error
@@ -61,7 +71,7 @@ def run_gate(model_path: Path, options: LoadOptions, policy: Policy, today: _dt.
         timeouts[name] = float(policy.timeouts.get(name, check.timeout_s))
         # only what the policy sets: a check keeps its own defaults (some are calibrated, not constants)
         context = {**base, "limits": dict(policy.limits.get(name, {})), "stage_results": []}
-        outcome = _run(lambda: _check_work(check, context), timeouts[name], isolate)
+        outcome = _run(lambda: _check_work(check, context), timeouts[name], threads)
         result, stages = _received(check, outcome, taken | {r.check for r in results})
         for stage in stages:  # a multi-stage check (the scan) reports each stage too
             stage.duration_s = None
@@ -73,7 +83,7 @@ def run_gate(model_path: Path, options: LoadOptions, policy: Policy, today: _dt.
     for name in policy.scenarios:
         key = f"scenario:{name}"
         timeouts[key] = float(policy.timeouts.get(key, SCENARIO_TIMEOUT_S))
-        results.append(_scenario(name, model_path, policy, refusal is not None, on_check, timeouts[key], isolate,
+        results.append(_scenario(name, model_path, policy, refusal is not None, on_check, timeouts[key], threads,
                                  {r.check for r in results}))
     config: dict[str, Any] = {"policy": policy.to_dict(), "seed": policy.seed,
                               "isolation": ISOLATED if isolate else INLINE, "timeout_s": timeouts}
@@ -87,8 +97,8 @@ def run_gate(model_path: Path, options: LoadOptions, policy: Policy, today: _dt.
     return report, refusal
 
 
-def _run(work: Callable[[], Any], timeout_s: float, isolate: bool) -> Outcome:
-    return run_isolated(work, timeout_s) if isolate else run_inline(work)
+def _run(work: Callable[[], Any], timeout_s: float, threads: int | None) -> Outcome:
+    return run_inline(work) if threads is None else run_isolated(work, timeout_s, threads)
 
 
 def _check_work(check: Check, context: dict[str, Any]) -> tuple[Any, Any]:
@@ -161,7 +171,7 @@ def _scenario_work(name: str, model_path: Path, seed: int) -> tuple[str, Any]:
 
 
 def _scenario(name: str, model_path: Path, policy: Policy, refused: bool, on_check: Callable[[str], None],
-              timeout_s: float, isolate: bool, taken: set[str]) -> CheckResult:
+              timeout_s: float, threads: int | None, taken: set[str]) -> CheckResult:
     """A required scenario run on the gated model; one that cannot run is an ERROR, never a pass."""
     def failed(error: str) -> CheckResult:
         return CheckResult(f"scenario:{name}", "1", description="a required scenario", error=error)
@@ -169,7 +179,7 @@ def _scenario(name: str, model_path: Path, policy: Policy, refused: bool, on_che
     if refused:
         return failed("not run: the model file was refused (see file_safety)")
     on_check(f"scenario {name}")
-    outcome = _run(lambda: _scenario_work(name, model_path, policy.seed), timeout_s, isolate)
+    outcome = _run(lambda: _scenario_work(name, model_path, policy.seed), timeout_s, threads)
     if outcome.kind == "raised":
         return failed(f"required scenario {name!r} crashed: {outcome.failure}")
     if outcome.kind == "timeout":
