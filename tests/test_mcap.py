@@ -715,3 +715,61 @@ def test_write_refuses_frames_it_cannot_record(tmp_path):
     with pytest.raises(BadInputError, match="cannot be a ROS topic name"):
         write_mcap([good, odd], tmp_path / "x.mcap")
     assert not (tmp_path / "x.mcap").exists()
+
+
+# ---------------------------------------------------------------- limits on what a message declares
+
+
+def _json_frame(path: Path, color: dict, depth: dict) -> Path:
+    """One Foxglove JSON frame: colour and depth documents as given, stamped T0."""
+    with open(path, "wb") as f:
+        w = McapWriter(f)
+        w.start(profile="", library="test")
+        ts = {"sec": T0 // 10**9, "nsec": 5}
+        for topic, schema, doc in ((RS4.color, "foxglove." + color.pop("schema"), color),
+                                   (RS4.depth, "foxglove." + depth.pop("schema"), depth)):
+            sid = w.register_schema(schema, "jsonschema", b'{"type": "object"}')
+            cid = w.register_channel(topic, "json", sid)
+            w.add_message(cid, log_time=T0, publish_time=T0, data=json.dumps({"timestamp": ts, **doc}).encode())
+        w.finish()
+    return path
+
+
+def _b64(data: bytes) -> str:
+    return base64.b64encode(data).decode()
+
+
+def test_compressed_images_are_sized_from_their_header_before_decoding(tmp_path):
+    import hostile_inputs as hi
+
+    rgb, mm = rgbd(np.random.default_rng(9))
+    good_depth = {"schema": "CompressedImage", "format": "png", "data": _b64(_png(mm))}
+    good_color = {"schema": "RawImage", "width": W, "height": H, "encoding": "rgb8", "step": W * 3,
+                  "data": _b64(rgb.tobytes())}
+    bombs = {"png": hi.png_bomb(100_000, 100_000), "jpeg": hi.jpeg_bomb(65_000, 65_000)}
+    for fmt, data in bombs.items():
+        path = _json_frame(tmp_path / f"{fmt}.mcap", {"schema": "CompressedImage", "format": fmt, "data": _b64(data)},
+                           dict(good_depth))
+        fails(path, "colour image 1", "image_pixels")
+    path = _json_frame(tmp_path / "depth.mcap", dict(good_color),
+                       {"schema": "CompressedImage", "format": "png", "data": _b64(bombs["png"])})
+    fails(path, "depth image 1", "image_pixels")
+    # a raw image that declares a gigapixel frame is refused on its declared size, not its data length
+    path = _json_frame(tmp_path / "raw.mcap", {**good_color, "width": 50_000, "height": 50_000, "step": 150_000},
+                       dict(good_depth))
+    fails(path, "50000x50000", "image_pixels")
+    (obs,) = drain(read_mcap(_json_frame(tmp_path / "good.mcap", dict(good_color), dict(good_depth))))
+    assert np.array_equal(obs.rgb, rgb)
+
+
+def test_camera_info_with_impossible_focal_length_is_refused(tmp_path):
+    rng = np.random.default_rng(10)
+    for fx, needle in ((0.0, "fx = 0.0"), (float("nan"), "fx = nan"), (-300.0, "fx = -300.0")):
+        path = tmp_path / f"fx{fx}.mcap"
+        bag = RosBag(path)
+        rgb, mm = rgbd(rng)
+        bag.image(RS4.color, T0, rgb)
+        bag.image(RS4.depth, T0, mm, "16UC1")
+        bag.camera_info(RS4.camera_info, T0, Intrinsics(fx, 40.0, 30.0, 20.0, W, H))
+        bag.close()
+        fails(path, "camera info 1", needle, "finite positive")

@@ -30,6 +30,12 @@ def command_errors() -> Iterator[None]:
         raise typer.Exit(int(exc.exit_code)) from None
     except (typer.Exit, typer.Abort, KeyboardInterrupt):
         raise
+    except MemoryError:
+        # the readers check the limits before allocating; what still runs out of memory is an input
+        # too big for this machine (exit 3), not a bug to report
+        error_line("an input needs more memory than this machine has. lower the limits to refuse it sooner "
+                   "(graspaudit --limit NAME=VALUE, docs/model-files.md), or use a machine with more memory")
+        raise typer.Exit(int(ExitCode.BAD_INPUT)) from None
     except Exception as exc:  # noqa: BLE001 - the last line of defence
         if os.environ.get(DEBUG_ENV):
             raise
