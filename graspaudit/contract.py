@@ -171,6 +171,17 @@ class InputContract:
         return replace(self, **changes) if changes else self
 
 
+def contract_data(value: Any, where: str) -> dict[str, Any]:
+    """A contract read from an untrusted file (sidecar, metadata) as a dict to merge overrides
+    into: null is empty, anything but a JSON object is a one-line error naming ``where``."""
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise BadInputError(f"{where}: the contract must be a JSON object, not {_kind(value)}",
+                            hint="see docs/model-files.md for the contract's keys")
+    return dict(value)
+
+
 def modality_of(channel_order: str) -> Modality:
     """The modality a channel order implies."""
     if not isinstance(channel_order, str):
