@@ -43,7 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"unknown classes {unknown}; known: {', '.join(fh.CLASSES)}")
     folder = Path(tempfile.mkdtemp(prefix="graspaudit-fuzz-"))
-    seeds = fh.build_seeds(folder / "seeds")
+    # the seeds' companion files (the valid half of a pair) stay beside the saved failures,
+    # so that each saved command line reproduces its case
+    seeds = fh.build_seeds(args.out / "seeds")
     by_class = {c: [s for s in seeds if s.input_class == c] for c in classes}
     by_class = {c: v for c, v in by_class.items() if v}
     work = folder / "work"
