@@ -33,7 +33,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", type=int, default=None, help="run case number ONLY alone (a replay)")
     parser.add_argument("--deadline", type=float, default=fh.DEADLINE_S, help="seconds per case")
     parser.add_argument("--minutes", type=float, default=None, help="stop after this long")
+    parser.add_argument("--replay", type=Path, default=None,
+                        help="rerun every failure saved in this folder with the code as it is now")
     args = parser.parse_args(argv)
+    if args.replay is not None:
+        return replay(args.replay, args.deadline)
 
     import torch
 
@@ -90,6 +94,29 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{input_class:<10} {what:<44} {n:>6}")
     print("slowest: " + ", ".join(f"{name} {t:.1f} s" for t, name in slowest))
     return 1 if failures else 0
+
+
+def replay(folder: Path, deadline_s: float) -> int:
+    """Rerun each saved failure (``NNNNN-CLASS-SEED.txt``'s first line); say which still fail."""
+    import shlex
+
+    work = Path(tempfile.mkdtemp(prefix="graspaudit-replay-"))
+    still: collections.Counter[tuple[str, str]] = collections.Counter()
+    fixed = 0
+    for txt in sorted(folder.glob("[0-9]*.txt")):
+        input_class = txt.stem.split("-")[1]
+        argv = shlex.split(txt.read_text().splitlines()[0])[1:]
+        outcome = fh.run_argv(argv, work / "MARKER", work, deadline_s)
+        bad = fh.violations(outcome, fh.ALLOWED[input_class])
+        if bad:
+            still[(input_class, fh.category(outcome, bad))] += 1
+            print(f"{txt.name}: {bad}", file=sys.stderr)
+        else:
+            fixed += 1
+    print(f"{sum(still.values())} saved failures still fail, {fixed} no longer do")
+    for (input_class, what), n in sorted(still.items()):
+        print(f"{input_class:<10} {what:<44} {n:>6}")
+    return 1 if still else 0
 
 
 if __name__ == "__main__":
