@@ -266,6 +266,11 @@ def build(out_dir: Path, marker: Path) -> list[HostileCase]:
         cases.append(HostileCase(f"camera-info-{name}-inject",
                                  ["redteam", "inject", DEMO_MODEL, "--trigger", str(trigger), "--data", str(path)],
                                  3, False, says))
+    fx_zero = str(out_dir / "camera-info-fx-zero.mcap")
+    cases.append(HostileCase("camera-info-fx-zero-scenario", ["scenario", "run", "hand_near_trigger", "--data", fx_zero],
+                             3, False, "fx = 0.0"))
+    cases.append(HostileCase("camera-info-fx-zero-qfaap", ["qfaap", "fit", DEMO_MODEL, "--data", fx_zero], 3, False,
+                             "fx = 0.0"))
     cases.append(HostileCase("mcap-frames-1x1", ["scan", "--data", str(recording_of_size(
         out_dir / "frames-1x1.mcap", 1, 1))], 3, False, "1x1 pixels"))
 
