@@ -24,7 +24,7 @@ from graspaudit.errors import BadInputError, UnsafeModelError
 from graspaudit.exitcodes import ExitCode
 from graspaudit.limits import LimitExceeded, limits_overridden
 from graspaudit.modelfile import load_model
-from graspaudit.modelfile import safepickle
+from graspaudit.modelfile import safepickle, torchpickle
 from graspaudit.modelfile.pickled import read
 from graspaudit.modelfile.safepickle import NN_CLASSES, SAFE_GLOBALS, RestrictedUnpickler, pickle_globals
 from graspaudit.plugins import get_registry
@@ -104,7 +104,7 @@ def test_zip_bomb_really_decompresses_to_hundreds_of_megabytes(corpus):
 def test_memo_bomb_is_refused_by_the_scan_before_any_unpickler(monkeypatch, corpus):
     cases, _ = corpus
     path = next(Path(c.argv[1]) for c in cases if c.name == "memo-index")
-    monkeypatch.setattr(safepickle.RestrictedUnpickler, "load", lambda self: pytest.fail("unpickler ran"))
+    monkeypatch.setattr(torchpickle.RestrictedUnpickler, "load", lambda self: pytest.fail("unpickler ran"))
     with pytest.raises(LimitExceeded) as info:
         read(path, get_registry())
     assert info.value.limit == "pickle_memo"
@@ -208,13 +208,13 @@ def test_a_reading_torch_disagrees_with_is_refused_naming_the_tensor(tmp_path, m
     """If graspaudit's reader ever resolved a tensor differently, the cross-check names it."""
     path = tmp_path / "plain.pt"
     torch.save({"a": torch.zeros(3), "b": torch.arange(4.0)}, path)
-    real = safepickle._tensor
+    real = torchpickle._tensor
 
     def off_by_one(obj, *args):
         t = real(obj, *args)
         return t + 1 if tuple(t.shape) == (4,) else t
 
-    monkeypatch.setattr(safepickle, "_tensor", off_by_one)
+    monkeypatch.setattr(torchpickle, "_tensor", off_by_one)
     with pytest.raises(UnsafeModelError) as info:
         read(path, get_registry())
     assert "tensor b: other values" in info.value.message
@@ -302,7 +302,7 @@ def test_a_legacy_pickle_that_is_also_a_tar_archive_is_refused(tmp_path):
     path.write_bytes(hp.tar_polyglot())
     with pytest.raises(RuntimeError, match="tar"):  # positive control: torch takes it for a tar archive
         torch.load(path, map_location="cpu", weights_only=True)
-    assert safepickle._load_legacy.__name__ and zipfile.is_zipfile(path) is False
+    assert not zipfile.is_zipfile(path)
     with pytest.raises(UnsafeModelError, match="tar archive"):
         read(path, get_registry())
 

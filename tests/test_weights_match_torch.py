@@ -11,7 +11,6 @@ wrote and nobody touched is never refused. A fixed-seed profile runs ~150 exampl
 from __future__ import annotations
 
 import collections
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -279,4 +278,3 @@ def test_storage_views_match_torch(tmp_path_factory, case):
 
 def test_the_profile_is_fixed_and_sized():
     assert PROFILE.derandomize and 100 <= PROFILE.max_examples <= 200
-    assert zipfile.ZipFile  # the damaged archives are written by hand (tests/hostile_pickles.py)

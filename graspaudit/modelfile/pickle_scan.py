@@ -20,7 +20,7 @@ import re
 from typing import Any, Callable
 
 from graspaudit.errors import BadInputError, UnsafeModelError
-from graspaudit.limits import LimitExceeded, check_limit, current_limits
+from graspaudit.limits import LimitExceeded, current_limits
 
 #: argument kinds of each opcode byte: (kind, size); kind 1 fixed size, 2 counted (size = bytes
 #: of the little-endian count), 3 text line(s) read with pickletools' own reader
@@ -42,6 +42,7 @@ for _op in pickletools.opcodes:
 _PAIR_LINES = {ord("c"), ord("i")}  # GLOBAL and INST: module and name, a line each
 _STOP = ord(".")
 _SKIP = [(_OPS[c][1], _OPS[c][2]) if c in _OPS else (-1, 0) for c in range(256)]
+_SIGNED = {ord("T"), ord("\x8b")}  # BINSTRING and LONG4 count in signed 4 bytes
 _POP = ord("0")
 
 #: a run of argument-less opcodes other than STOP: each byte of it is one opcode
@@ -52,7 +53,6 @@ _NO_ARG_RUN = re.compile(b"[" + b"".join(re.escape(bytes([c])) for c, (_, kind, 
 _FAST = {c: size for c, (op, kind, size) in _OPS.items()
          if op.name in ("NONE", "NEWTRUE", "NEWFALSE", "BININT", "BININT1", "BININT2", "BINFLOAT", "POP")}
 _TEXT_OPS = {"SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "SHORT_BINSTRING", "BINSTRING"}
-_MARK = object()
 _MAX_TEXT = 1000  # longer strings are never module or class names
 
 
@@ -77,7 +77,7 @@ class OpcodeCounter:
     def __init__(self, source: str = "model file", start: int = 0):
         self.source, self.pos, self.count, self.done = source, start, 0, False
         self.limit = current_limits().pickle_opcodes
-        self._line_from = start
+        self._line_from, self._newlines = start, []  # how far an unfinished text line was searched
 
     def feed(self, data: bytes | bytearray) -> None:
         pos, count, end, limit, skip = self.pos, self.count, len(data), self.limit, _SKIP
@@ -98,15 +98,23 @@ class OpcodeCounter:
             elif kind == _COUNTED:
                 if pos + 1 + size > end:
                     break
-                nxt = pos + 1 + size + abs(int.from_bytes(data[pos + 1:pos + 1 + size], "little", signed=True))
-            elif kind == _LINE:
-                newline = data.find(b"\n", max(pos + 1, self._line_from))
-                if newline >= 0 and code in _PAIR_LINES:
-                    newline = data.find(b"\n", newline + 1)
-                if newline < 0:
-                    self._line_from = max(pos + 1, end - 1) if code not in _PAIR_LINES else pos + 1
+                length = int.from_bytes(data[pos + 1:pos + 1 + size], "little", signed=code in _SIGNED)
+                if length < 0:
+                    break  # malformed: the full scan says where
+                nxt = pos + 1 + size + length
+            elif kind == _LINE:  # one line, or two for GLOBAL and INST; searched once however it arrives
+                lines_needed = 2 if code in _PAIR_LINES else 1
+                while len(self._newlines) < lines_needed:
+                    newline = data.find(b"\n", max(pos + 1, self._line_from,
+                                                   self._newlines[-1] + 1 if self._newlines else 0))
+                    if newline < 0:
+                        break
+                    self._newlines.append(newline)
+                if len(self._newlines) < lines_needed:
+                    self._line_from = end
                     break
-                nxt = newline + 1
+                nxt = self._newlines[lines_needed - 1] + 1
+                self._newlines, self._line_from = [], 0
             else:
                 break  # an unknown opcode: the full scan says where
             if nxt > end:
@@ -212,7 +220,7 @@ def scan_pickle(data: bytes, *, is_module: Callable[[str], bool] = lambda q: Fal
         elif kind == _COUNTED:
             if pos + size > end:
                 raise bad(f"{name} is cut off")
-            length = int.from_bytes(view[pos:pos + size], "little", signed=size == 4 and name in ("BINSTRING", "LONG4"))
+            length = int.from_bytes(view[pos:pos + size], "little", signed=code in _SIGNED)
             pos += size
             if length < 0 or pos + length > end:
                 raise bad(f"{name} declares {length:,} bytes where {end - pos:,} remain")
@@ -352,7 +360,7 @@ def scan_pickle(data: bytes, *, is_module: Callable[[str], bool] = lambda q: Fal
             pop_mark()
             continue
         if name == "DUP":
-            if not stack:
+            if len(stack) == (marks[-1] if marks else 0):
                 raise bad("DUP of an empty stack")
             stack.append(stack[-1])
             continue
@@ -390,4 +398,4 @@ def stream_globals(data: bytes, names: set[str] | None = None, **kwargs: Any) ->
     return sorted(names)
 
 
-__all__ = ["scan_pickle", "stream_globals", "check_limit"]
+__all__ = ["OpcodeCounter", "scan_pickle", "stream_globals"]

@@ -16,8 +16,8 @@ import torch
 
 from graspaudit.contract import InputContract, modality_of
 from graspaudit.errors import BadInputError, ModelFormatError
-from graspaudit.modelfile.safepickle import (PickleContents, ModuleRecord, TRUST_HINT, is_legacy_pickle,
-                                             load_torch_pickle, zip_data_pkl)
+from graspaudit.modelfile.safepickle import TRUST_HINT, ModuleRecord
+from graspaudit.modelfile.torchpickle import PickleContents, is_legacy_pickle, load_torch_pickle, zip_data_pkl
 from graspaudit.modelfile.torchcheck import check_same_weights
 from graspaudit.models.adapter import GraspModel, ModelSource
 from graspaudit.models.registry import Architecture, LoadOptions
