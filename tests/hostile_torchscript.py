@@ -141,6 +141,18 @@ class LoopsOnRealInput(nn.Module):
         return _maps(self.conv(x))
 
 
+class AllocatesTooMuch(nn.Module):
+    """Asks the allocator for 64 GiB on every pass (only pure tensor ops: the memory ceiling stops it)."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv = nn.Conv2d(4, 4, 1)
+
+    def forward(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        big = torch.zeros([1 << 34])
+        return _maps(self.conv(x) + big[0])
+
+
 class Clean(nn.Module):
     def __init__(self):
         super().__init__()
@@ -212,6 +224,9 @@ def build(out_dir: Path, marker: Path) -> list[HostileCase]:
         cases.append(HostileCase(name, ["inspect", str(path)], 4, says=says))
     loop = save_scripted(LoopsOnRealInput(), out_dir / "ts-loop-on-real-input.pt", "loop")
     cases.append(HostileCase("ts-loop-on-real-input", ["inspect", str(loop)], 3, bomb=True, says="model_cpu"))
+    greedy = save_scripted(AllocatesTooMuch(), out_dir / "ts-forward-allocates-64GiB.pt", "greedy")
+    cases.append(HostileCase("ts-forward-allocates-64GiB", ["inspect", str(greedy)], 3, bomb=True,
+                             says="model_memory_bytes"))
     constants = edit_entries(clean, out_dir / "ts-constants-os-system.pt", {"constants.pkl": os_system_pickle(marker)})
     cases.append(HostileCase("ts-constants-os-system", ["inspect", str(constants)], 4, says="os.system"))
     duplicate = edit_entries(clean, out_dir / "ts-duplicate-code-entry.pt", {}, extra=[(
