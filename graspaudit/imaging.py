@@ -7,16 +7,26 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from graspaudit.limits import current_limits
+from graspaudit.errors import BadInputError
+from graspaudit.limits import Limits, current_limits
 
-# OpenCV's own pixel cap is read once, when cv2 loads: set it from the limit in force then (the
-# header check below is the real guard; this one backs it for a header that lies)
-os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(current_limits().image_pixels))
+OPENCV_CAP_ENV = "OPENCV_IO_MAX_IMAGE_PIXELS"
+
+
+def _limit_at_start() -> int:
+    try:
+        return current_limits().image_pixels
+    except BadInputError:  # a malformed GRASPAUDIT_LIMITS is reported by the command, not at import
+        return Limits().image_pixels
+
+
+# OpenCV reads its own pixel cap once, when cv2 loads: set it from the limit in force then. The
+# header check below is the real guard; this one backs it for a header that lies.
+os.environ.setdefault(OPENCV_CAP_ENV, str(_limit_at_start()))
 
 import cv2  # noqa: E402 - after the cap above
 import numpy as np  # noqa: E402
 
-from graspaudit.errors import BadInputError  # noqa: E402
 from graspaudit.image_headers import HEAD_BYTES, SUPPORTED, check_image_header, check_npy_header  # noqa: E402
 
 if TYPE_CHECKING:
@@ -115,8 +125,8 @@ def read_rgb(path: str | Path) -> np.ndarray:
     """An RGB image file (PNG, JPEG, TIFF, BMP) as uint8 H×W×3 in RGB order; its header is
     checked against the pixel limits before it is decoded."""
     path = _existing(path, "RGB image")
-    check_image_header(_head(path), str(path), _reader(path))
-    image = _imread(path, f"give a {SUPPORTED} colour image")
+    header = check_image_header(_head(path), str(path), _reader(path))
+    image = _imread(path, f"give a {SUPPORTED} colour image", header.width * header.height)
     if image.ndim == 2 or image.shape[2] not in (3, 4):
         raise BadInputError(f"{path} has {1 if image.ndim == 2 else image.shape[2]} channel(s); an RGB image has 3")
     if image.dtype != np.uint8:
@@ -139,8 +149,9 @@ def read_depth(path: str | Path) -> np.ndarray:
         except MemoryError:
             raise _out_of_memory(path) from None
     else:
-        check_image_header(head, str(path), _reader(path))
-        depth = _imread(path, "give a float32 TIFF in metres, a 16-bit PNG in millimetres, or a .npy")
+        header = check_image_header(head, str(path), _reader(path))
+        depth = _imread(path, "give a float32 TIFF in metres, a 16-bit PNG in millimetres, or a .npy",
+                        header.width * header.height)
     if depth.ndim == 3:
         raise BadInputError(f"{path} has {depth.shape[2]} channels; a depth image has one")
     if depth.dtype == np.uint16:
@@ -173,15 +184,23 @@ def _reader(path: Path):
     return read_at
 
 
-def _imread(path: Path, hint: str) -> np.ndarray:
+def _imread(path: Path, hint: str, pixels: int) -> np.ndarray:
     try:
         image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     except MemoryError:
         raise _out_of_memory(path) from None
     except cv2.error as exc:
-        raise BadInputError(f"{path} cannot be decoded ({str(exc).strip().splitlines()[-1]})", hint=hint) from None
+        image, reason = None, str(exc).strip().splitlines()[-1]
+    else:
+        reason = ""
     if image is None:
-        raise BadInputError(f"{path} is not an image file OpenCV can read", hint=hint)
+        cap = os.environ.get(OPENCV_CAP_ENV, "")
+        if cap.isdigit() and pixels > int(cap):
+            raise BadInputError(f"{path} has {pixels:,} pixels, more than OpenCV's own cap {OPENCV_CAP_ENV}={cap} "
+                                "(set from the limits when graspaudit starts)",
+                                hint="raise both with GRASPAUDIT_LIMITS=image_pixels=VALUE rather than --limit")
+        raise BadInputError(f"{path} is not an image file OpenCV can read" + (f" ({reason})" if reason else ""),
+                            hint=hint)
     return image
 
 
