@@ -58,7 +58,8 @@ def _argv(case, command: str, corpus) -> list[str]:
 
 
 CASE_NAMES = ["ts-from-file-forward", "ts-setstate-writer", "ts-op-behind-interface", "ts-op-in-exported-method",
-              "ts-loop-on-real-input", "ts-forward-allocates-64GiB", "ts-constants-os-system", "ts-duplicate-code-entry", "ts-code-declares-600MB"]
+              "ts-loop-on-real-input", "ts-forward-allocates-64GiB", "ts-constants-os-system",
+              "ts-duplicate-code-entry", "ts-code-declares-600MB"]
 
 
 @pytest.mark.parametrize("command", COMMANDS)

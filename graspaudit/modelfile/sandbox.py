@@ -9,22 +9,16 @@ plus ``Limits.model_memory_bytes``, and ``RLIMIT_CPU`` set before each request t
 seconds that request may use. Where the kernel has no Landlock the resource limits still
 apply and graspaudit says so on stderr.
 
-The parent talks to it over a socket pair in length-prefixed frames: a JSON header and raw
-tensor bytes. Nothing from the worker is unpickled; its frames are checked against the
-limits before they are read.
+The parent talks to it over a socket pair in the frames of :mod:`graspaudit.modelfile.ts_wire`.
 """
 
 from __future__ import annotations
 
 import ctypes
-import json
-import math
 import os
 import resource
-import select
 import signal
 import socket
-import struct
 import sys
 import threading
 import time
@@ -35,14 +29,9 @@ import torch
 
 from graspaudit.errors import BadInputError
 from graspaudit.limits import LimitExceeded, current_limits
+from graspaudit.modelfile.ts_wire import recv_frame, send_frame
 
 Handler = Callable[[dict[str, Any], list[torch.Tensor]], tuple[dict[str, Any], list[torch.Tensor]]]
-
-_FRAME = struct.Struct("<QI")
-_HEADER_MAX = 1 << 20
-_DTYPES = {str(d).removeprefix("torch."): d for d in (
-    torch.float32, torch.float64, torch.float16, torch.bfloat16, torch.int64, torch.int32, torch.int16,
-    torch.int8, torch.uint8, torch.bool)}
 
 # Landlock (linux/landlock.h); the syscall numbers are the same on every architecture
 _SYS_CREATE_RULESET, _SYS_ADD_RULE, _SYS_RESTRICT_SELF = 444, 445, 446
@@ -153,66 +142,6 @@ def set_cpu_budget(seconds: float) -> None:
     if hard != resource.RLIM_INFINITY:
         soft = min(soft, hard)
     resource.setrlimit(resource.RLIMIT_CPU, (soft, hard))
-
-
-# -- frames -------------------------------------------------------------------------------
-
-
-def send_frame(sock: socket.socket, header: dict[str, Any], tensors: list[torch.Tensor]) -> None:
-    tensors = [t.detach().contiguous().cpu() for t in tensors]
-    header = {**header, "tensors": [[str(t.dtype).removeprefix("torch."), list(t.shape)] for t in tensors]}
-    head = json.dumps(header).encode()
-    payload = [t.view(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"" for t in tensors]
-    sock.sendall(_FRAME.pack(len(head) + sum(len(p) for p in payload), len(head)) + head)
-    for part in payload:
-        sock.sendall(part)
-
-
-def recv_frame(sock: socket.socket, max_bytes: int, deadline: float | None = None
-               ) -> tuple[dict[str, Any], list[torch.Tensor]] | None:
-    """One frame, or None if the other side closed; ValueError for a malformed frame."""
-    prefix = _recv_exact(sock, _FRAME.size, deadline, allow_eof=True)
-    if prefix is None:
-        return None
-    total, head_len = _FRAME.unpack(prefix)
-    if head_len > min(total, _HEADER_MAX) or total > max_bytes + _HEADER_MAX:
-        raise ValueError(f"a frame of {total} bytes")
-    header = json.loads(_recv_exact(sock, head_len, deadline) or b"")
-    if not isinstance(header, dict) or not isinstance(header.get("tensors", []), list):
-        raise ValueError("a frame header that is not an object")
-    layout = []
-    for item in header.pop("tensors", []):
-        if (not isinstance(item, list) or len(item) != 2 or item[0] not in _DTYPES
-                or not isinstance(item[1], list) or len(item[1]) > 8
-                or not all(isinstance(n, int) and 0 <= n < 1 << 40 for n in item[1])):
-            raise ValueError("a malformed tensor description")
-        dtype = _DTYPES[item[0]]
-        layout.append((dtype, item[1], math.prod(item[1]) * dtype.itemsize))
-    if sum(n for _, _, n in layout) != total - head_len:
-        raise ValueError("tensor sizes that do not add up to the frame")
-    tensors = []
-    for dtype, shape, nbytes in layout:
-        raw = bytearray(_recv_exact(sock, nbytes, deadline) or b"") if nbytes else bytearray()
-        flat = torch.frombuffer(raw, dtype=torch.uint8) if nbytes else torch.empty(0, dtype=torch.uint8)
-        tensors.append(flat.view(dtype).reshape(shape) if nbytes else torch.empty(shape, dtype=dtype))
-    return header, tensors
-
-
-def _recv_exact(sock: socket.socket, n: int, deadline: float | None, allow_eof: bool = False) -> bytes | None:
-    chunks, got = [], 0
-    while got < n:
-        if deadline is not None:
-            left = deadline - time.monotonic()
-            if left <= 0 or not select.select([sock], [], [], left)[0]:
-                raise TimeoutError
-        chunk = sock.recv(min(n - got, 1 << 22))
-        if not chunk:
-            if allow_eof and got == 0:
-                return None
-            raise EOFError("the worker closed its socket mid-frame")
-        chunks.append(chunk)
-        got += len(chunk)
-    return b"".join(chunks)
 
 
 # -- the worker process ----------------------------------------------------------------------

@@ -64,7 +64,12 @@ class ModelRunner:
             worker.close()
             raise UnsafeModelError(f"{self.name}'s compiled graph calls {', '.join(refused[:5])}, which graspaudit "
                                    "does not run", globals_=refused)
-        self.parameter_shapes = [list(map(int, s)) for s in reply.get("parameters", [])][:100_000]
+        try:
+            self.parameter_shapes = [_shape_of(s) for s in reply.get("parameters", [])[:100_000]]
+        except (TypeError, ValueError):
+            worker.close()
+            raise BadInputError(f"{self.name}'s sandboxed worker answered out of protocol",
+                                hint="the archive may be hostile") from None
         return worker
 
     def _worker(self) -> Worker:
@@ -96,7 +101,8 @@ class ModelRunner:
         header = {"op": "forward", "id": self.next_id, "grad": grad, "training": training, "cpu_s": cpu_s}
         reply, outs = self._request(header, [x.detach()], cpu_s, limit, f"forward pass on a {_shape(x)} input")
         if self.calibration_cpu_s is None:
-            self.calibration_cpu_s = max(float(reply.get("cpu_s", 0.0)), 1e-3)
+            cpu_s = reply.get("cpu_s")
+            self.calibration_cpu_s = max(float(cpu_s), 1e-3) if isinstance(cpu_s, (int, float)) else 1e-3
             self.calibration_numel = max(x.numel(), 1)
         layout = reply.get("layout")
         if layout not in ("tensor", "tuple") or (layout == "tensor" and len(outs) != 1):
@@ -290,6 +296,14 @@ def _line(text: Any) -> str:
 
     line = torch_error_line(RuntimeError(str(text or "")))
     return _PRINTABLE.sub(" ", line).strip()[:240] or "no message"
+
+
+def _shape_of(value: Any) -> list[int]:
+    """A parameter shape as the worker reported it, checked (it comes from untrusted code)."""
+    if not isinstance(value, list) or len(value) > 8 or not all(isinstance(n, int) and 0 <= n < 1 << 40
+                                                                 for n in value):
+        raise ValueError("not a shape")
+    return list(value)
 
 
 def _shape(x: torch.Tensor) -> str:
