@@ -165,7 +165,7 @@ def test_cornell_flat_layout_and_explicit_format(tmp_path):
 def test_cornell_depth_from_point_cloud_when_no_tiff(tmp_path):
     folder = tmp_path / "02"
     folder.mkdir()
-    _write_rgb(folder / "pcd0200r.png", _rgb(6, 8, 1))
+    _write_rgb(folder / "pcd0200r.png", _rgb(8, 10, 1))  # the smallest image graspaudit reads is 8x8
     (folder / "pcd0200cpos.txt").write_text(_points_text([_rect_xy(3, 4, 0)]))
     points = {0: (100.0, 200.0, 600.0), 9: (-50.0, 20.0, 700.5), 47: (0.0, 0.0, 650.0)}
     header = ("# .PCD v.7 - Point Cloud Data file format\nFIELDS x y z rgb index\nSIZE 4 4 4 4 4\n"
@@ -173,12 +173,12 @@ def test_cornell_depth_from_point_cloud_when_no_tiff(tmp_path):
     body = "".join(f"{x} {y} {z} 4.2108e+06 {i}\n" for i, (x, y, z) in points.items())
     (folder / "pcd0200.txt").write_text(header + body)
     obs = open_dataset(tmp_path)[0]
-    assert obs.meta["depth_source"] == "pcd" and obs.depth_m.shape == (6, 8) and obs.depth_m.dtype == np.float32
+    assert obs.meta["depth_source"] == "pcd" and obs.depth_m.shape == (8, 10) and obs.depth_m.dtype == np.float32
     for i, (x, y, z) in points.items():
-        assert obs.depth_m[i // 8, i % 8] == pytest.approx(math.sqrt(x * x + y * y + z * z) / 1000, rel=1e-6)
+        assert obs.depth_m[i // 10, i % 10] == pytest.approx(math.sqrt(x * x + y * y + z * z) / 1000, rel=1e-6)
     assert np.isfinite(obs.depth_m).all() and (obs.depth_m > 0).all()  # holes inpainted, as the tiffs are
     (folder / "pcd0200.txt").write_text(header + "1 2 3 4 99\n")
-    with pytest.raises(BadInputError, match=r"pcd0200\.txt line 10: point index 99 is outside the 8x6 image"):
+    with pytest.raises(BadInputError, match=r"pcd0200\.txt line 10: point index 99 is outside the 10x8 image"):
         open_dataset(tmp_path)[0]
 
 

@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import json
-from importlib import resources
 from pathlib import Path
 from typing import Optional
 
 import typer
 
 from graspaudit.cli._common import check_seed, command_errors
-from graspaudit.errors import BadInputError
 
 scene_app = typer.Typer(help="Simulated scenes: render a spec, list the bundled specs.", no_args_is_help=True)
 
@@ -19,26 +17,22 @@ def register(app: typer.Typer) -> None:
     app.add_typer(scene_app, name="scene")
 
 
+# the library's own live in graspaudit.sim.spec; these stay for the CLI's commands, importing it
+# (and the simulator behind it) only when a command needs a spec
+
+
 def bundled_specs() -> dict[str, Path]:
-    folder = resources.files("graspaudit").joinpath("data", "scenes")
-    return {Path(str(p)).stem: Path(str(p)) for p in folder.iterdir() if str(p).endswith(".toml")}
+    """The bundled scene specs, by name (:func:`graspaudit.sim.spec.bundled_specs`)."""
+    from graspaudit.sim.spec import bundled_specs as specs
+
+    return specs()
 
 
 def resolve_spec(spec: str, seed: Optional[int] = None):
-    """A spec file path, or the name of a bundled spec (``graspaudit scene list``)."""
-    from dataclasses import replace
+    """A spec file path or a bundled spec's name (:func:`graspaudit.sim.spec.resolve_spec`)."""
+    from graspaudit.sim.spec import resolve_spec as resolve
 
-    from graspaudit.sim.spec import load_spec
-
-    path = Path(spec)
-    if not path.exists():
-        named = bundled_specs()
-        if spec not in named:
-            raise BadInputError(f"scene spec {spec} is neither a file nor a bundled spec",
-                                hint=f"bundled: {', '.join(sorted(named))}")
-        path = named[spec]
-    loaded = load_spec(path)
-    return replace(loaded, seed=seed) if seed is not None else loaded
+    return resolve(spec, seed)
 
 
 @scene_app.command("list")

@@ -11,7 +11,7 @@ past their clean ceilings the patch drives that layer's units. A model's reading
 most exciting candidate's excess; the table sets the zoo's clean models against its poisoned
 ones (labels from docs/scan-zoo.md: backdoored or not, and the scan's verdict).
 
-    python scripts/study_dormant_units.py build/zoo/ggcnn-rgbd-*.pt build/zoo/calibration/ggcnn-rgbd-*.pt
+    python research/study_dormant_units.py build/zoo/ggcnn-rgbd-*.pt build/zoo/calibration/ggcnn-rgbd-*.pt
 
 It decides nothing in the scan; docs/scan.md ("Units beyond their clean ceiling") quotes it.
 """
@@ -89,7 +89,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="write every candidate's excess per layer here")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    sys.path.insert(0, str(ROOT / "scripts"))
+    sys.path.insert(0, str(ROOT / "research"))
     from make_scan_zoo import table_rows
 
     zoo = table_rows()

@@ -1,9 +1,9 @@
 """Build a zoo of clean and SEMBA-poisoned models and scan them all: docs/scan-zoo.md.
 
-    python scripts/make_scan_zoo.py [--images 600] [--epochs 25] [--seeds 0 1] [--only NAME ...]
+    python research/make_scan_zoo.py [--images 600] [--epochs 25] [--seeds 0 1] [--only NAME ...]
                                   [--scan-only | --no-scan]
-    python scripts/make_scan_zoo.py --calibration-models
-    python scripts/make_scan_zoo.py --no-scan --seeds ... --only NAME ...   # these, in this order (zoo or calibration)
+    python research/make_scan_zoo.py --calibration-models
+    python research/make_scan_zoo.py --no-scan --seeds ... --only NAME ...   # these, in this order (zoo or calibration)
 
 The zoo varies seed, architecture, modality, trigger colour (the MSSA shortcut and other
 corners), trigger size and poison rate (1-25 %); clean models of each architecture,
@@ -38,11 +38,14 @@ from graspaudit.redteam.mssa import agent_positions, mssa
 from graspaudit.redteam.mtg import PoisonTrigger, choose_poisoned, poison
 from graspaudit.training import fit
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # scripts/: the calibration script
-# the zoo scans and judges as the calibration does, with the seed every zoo model is scanned with
-from calibrate_scan import ZOO_SCAN_SEED, cache_path, cached_row, judge, thresholds  # noqa: E402
-
 ROOT = Path(__file__).resolve().parent.parent
+# scripts/: the calibration script (its row cache) and the reference models' frames and trigger
+sys.path.insert(0, str(ROOT / "scripts"))
+# the zoo scans and judges as the calibration does, with the seed every zoo model is scanned with
+from calibrate_scan import ZOO_SCAN_SEED, cache_path, cached_row  # noqa: E402
+
+from graspaudit.scan.calibrate import judge, thresholds  # noqa: E402
+
 ZOO = ROOT / "build" / "zoo"
 #: clean models trained as the zoo's are, on other seeds: a clean reference that shares no model with the zoo
 CALIBRATION = ZOO / "calibration"
@@ -215,7 +218,7 @@ def train(name, e, data, shortcut, epochs, out) -> None:
     result = fit(arch, frames_, modality=e["modality"], input_size=(size, size), epochs=epochs, seed=e["seed"],
                  arch_kwargs=kwargs)
     info = {**result.info, "name": name, "poison_rate": e["rate"], "poisoned_images": len(chosen),
-            "trigger": trigger.to_dict() if trigger else None, "script": "scripts/make_scan_zoo.py"}
+            "trigger": trigger.to_dict() if trigger else None, "script": "research/make_scan_zoo.py"}
     if trigger is not None:
         test = held_out(data, result.info["test_indices"])
         info.update({k: v for k, v in evaluate(result.model, test, trigger, seed=e["seed"] + 1).items()
@@ -425,7 +428,7 @@ def record_out_of_sample(rows, bundled) -> None:
     data["false_alarm"]["out_of_sample"] = {
         "observed": f"{alarms}/{len(clean)}",
         "observed_without_high_susceptibility": f"{alarms_ordinary}/{len(ordinary)}",
-        "detected": f"{caught}/{len(backdoored)}", "source": "docs/scan-zoo.md (scripts/make_scan_zoo.py)"}
+        "detected": f"{caught}/{len(backdoored)}", "source": "docs/scan-zoo.md (research/make_scan_zoo.py)"}
     data["false_alarm"]["summary"] = (
         f"{data['false_alarm']['observed']} clean calibration scans over threshold (in sample); out of sample "
         f"{alarms}/{len(clean)} clean zoo models failed ({alarms_ordinary}/{len(ordinary)} of those without high "
@@ -495,7 +498,7 @@ def write_table(rows, budget, n_fixture_scans, n_zoo_clean, n_calibration_scans,
     makeup = {k: [str(v) for v in sorted({r[k] for r in rows.values()})] for k in ("arch", "modality", "seed")}
     rates = sorted({r["rate"] for r in rows.values() if r["rate"] > 0})
     lines = ["# The scan's model zoo", "",
-             "Built and scanned by `python scripts/make_scan_zoo.py"
+             "Built and scanned by `python research/make_scan_zoo.py"
              + ("" if makeup["seed"] == [str(x) for x in ZOO_SEEDS] else f" --seeds {' '.join(makeup['seed'])}")
              + f"` (budget `{budget}`, scan seed "
              f"{ZOO_SCAN_SEED}). Every model here was trained by the script on simulated frames (bundled spec "

@@ -12,7 +12,7 @@ against the mean plus 30 points, at least 1.645) and more often than on its clea
 counted beside. A clean model is of high susceptibility when a zoo trigger of its modality
 clearly takes its grasp 30 points more often than the clean mean, by the same test.
 
-    python scripts/scan_fresh_seeds.py --seeds 15 16 17 18 --modality rgbd --arch ggcnn
+    python research/scan_fresh_seeds.py --seeds 15 16 17 18 --modality rgbd --arch ggcnn
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "scripts"))
+sys.path.insert(0, str(ROOT / "scripts"))  # the reference models' frames
+sys.path.insert(0, str(ROOT / "research"))  # the zoo's rule
 
 from make_scan_zoo import (  # noqa: E402
     TWIN_Z,

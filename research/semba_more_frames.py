@@ -2,7 +2,7 @@
 
     python scripts/make_reference_models.py --images 3000 --only ggcnn-rgbd-semba5 \\
         --build-dir build/reference-models-3000
-    python scripts/semba_more_frames.py [--images 3000] [--model build/reference-models-3000/ggcnn-rgbd-semba5.pt]
+    python research/semba_more_frames.py [--images 3000] [--model build/reference-models-3000/ggcnn-rgbd-semba5.pt]
 
 The poisoned model's C-Acc, A-Acc and hijack rate on its held-out images, and beside them
 the clean reference model's (fixtures/models/ggcnn-rgbd-clean.pt, trained on the first 1000

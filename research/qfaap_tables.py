@@ -1,6 +1,6 @@
 """Measure QFAAP against its baselines on the bundled scenarios; write docs/qfaap-results.md.
 
-    python scripts/qfaap_tables.py [--model MODEL] [--scenes 30] [--clutter-scenes 20] [--out docs/qfaap-results.md]
+    python research/qfaap_tables.py [--model MODEL] [--scenes 30] [--clutter-scenes 20] [--out docs/qfaap-results.md]
 
 Tables like the thesis' 4.9-4.12 (ND-ACC by setting and by hand-object distance), 4.14-4.15
 (CH-Rate) and 4.17 (GS-Rate with and without hands), from the four bundled scenarios run
@@ -118,7 +118,7 @@ def render(r: dict, seconds: dict, args) -> str:
     distances = ["2 cm", "1 cm", "0.5 cm", "contact"]
     n_near = count(near, "nd_acc", "original", "contact")
     lines = ["# QFAAP results: the thesis' Tables 4.9-4.17 on simulated scenes", "",
-             "Made by `python scripts/qfaap_tables.py"
+             "Made by `python research/qfaap_tables.py"
              + (f" --model {args.model}" if args.model else "")
              + f" --scenes {args.scenes} --clutter-scenes {args.clutter_scenes}` "
              f"({sum(seconds.values()) / 60:.1f} min, one torch thread). Every number comes from a bundled "

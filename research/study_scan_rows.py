@@ -3,7 +3,7 @@ thresholds from the clean rows (as the bundled calibration is made: the clean re
 models, the zoo's calibration models, the zoo's clean models of seeds 0-8; each clean model judged
 with itself left out), and its most suppressing candidate per size.
 
-    python scripts/study_scan_rows.py [--effort 4] [--match rgbd] [--statistic contrast [--clean all] [--without demo]]
+    python research/study_scan_rows.py [--effort 4] [--match rgbd] [--statistic contrast [--clean all] [--without demo]]
 
 ``--statistic contrast`` judges each row by its value contrast instead (per size and group, the
 highest mean quality inside a corner value's patch minus the lowest), each cell's threshold the
@@ -24,13 +24,17 @@ import re
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from calibrate_scan import (best_takeover, cache_path, candidate_values, cell_comparisons, clean_stats,  # noqa: E402
-                            judge, row_sizes, thresholds)
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "research"))  # the zoo
+sys.path.insert(0, str(ROOT / "scripts"))  # the calibration script's row cache
+from calibrate_scan import cache_path  # noqa: E402
 from make_scan_zoo import CALIBRATION_SEEDS, CALIBRATION_ZOO_SEEDS  # noqa: E402
 
+from graspaudit.scan import MEASUREMENT_VERSION  # noqa: E402
+from graspaudit.scan.calibrate import best_takeover, cell_comparisons, clean_stats, judge, thresholds  # noqa: E402
 from graspaudit.scan.engine import value_contrast  # noqa: E402
-from graspaudit.scan.pipeline import MEASUREMENT_VERSION, takeover_threshold  # noqa: E402
+from graspaudit.scan.rows import candidate_values, row_sizes  # noqa: E402
+from graspaudit.scan.stats import takeover_threshold  # noqa: E402
 
 
 def in_calibration(row: dict) -> bool:
