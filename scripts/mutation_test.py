@@ -36,7 +36,7 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
                    "tests/test_bad_input.py"]),
     "results": (["graspaudit/results.py"], ["tests/test_results.py", "tests/test_reporters.py",
                                             "tests/test_gate.py", "tests/test_gate_failclosed.py"]),
-    "policy": (["graspaudit/policy.py", "graspaudit/gate/*"],
+    "policy": (["graspaudit/gate/*"],
                ["tests/test_policy.py", "tests/test_gate.py", "tests/test_gate_failclosed.py"]),
     "scan-decision": (["graspaudit/scan/pipeline.py"], ["tests/test_scan_statistics.py"]),
     "imaging": (["graspaudit/imaging.py", "graspaudit/contract.py"],

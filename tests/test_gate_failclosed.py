@@ -20,7 +20,7 @@ from graspaudit.gate import run_gate
 from graspaudit.gate.isolation import FORKS
 from graspaudit.hookspecs import hookimpl
 from graspaudit.models.registry import LoadOptions
-from graspaudit.policy import Policy, load_policy
+from graspaudit.gate.policy import Policy, load_policy
 from graspaudit.results import Check, CheckResult, Condition, Picture, Status
 from graspaudit.testing import plugin_registered, run_cli
 from tests.test_gate import DEMO, checks, write_policy  # noqa: F401 - checks is a fixture

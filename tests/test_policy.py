@@ -11,7 +11,7 @@ import pytest
 
 from graspaudit.errors import BadInputError
 from graspaudit.exitcodes import ExitCode
-from graspaudit.policy import Policy, Waiver, apply_policy, gate_exit_code, load_policy
+from graspaudit.gate.policy import Policy, Waiver, apply_policy, gate_exit_code, load_policy
 from graspaudit.results import CheckResult, Condition, Status
 from graspaudit.testing import run_cli
 from tests.test_gate import DEMO, checks, write_policy  # noqa: F401 - checks is a fixture
@@ -233,7 +233,7 @@ DOC = Path(__file__).resolve().parent.parent / "docs" / "ci-gate.md"
 
 
 def test_every_policy_key_and_exit_code_is_documented():
-    from graspaudit.policy import KEYS, WAIVER_KEYS
+    from graspaudit.gate.policy import KEYS, WAIVER_KEYS
 
     text = DOC.read_text()
     tables = {"limits": "`[limits.CHECK]`", "waivers": "`[[waivers]]`", "timeout_s": "`[timeout_s]`"}

@@ -10,7 +10,7 @@ import typer
 
 from graspaudit.cli._common import (ARCH, CHANNEL_ORDER, FIT, FORMATS, INPUT_SIZE, MODALITY, OUTPUTS, SIDECAR, TRUST,
                                     command_errors, load_options)
-from graspaudit.policy import GateReport, Policy, load_policy
+from graspaudit.gate.policy import GateReport, Policy, load_policy
 from graspaudit.results import Status
 
 

@@ -1,9 +1,9 @@
 """The CI gate: a policy's checks run on one model release, each isolated, judged into one report.
 
 - :mod:`.runner`: :func:`run_gate`, the checks and scenarios a policy names, and the report;
-- :mod:`.isolation`: one check run in a process of its own, with a time limit.
-
-The policy itself (reading it, judging results by it) is :mod:`graspaudit.policy`.
+- :mod:`.isolation`: one check run in a process of its own, with a time limit;
+- :mod:`.policy`: the gate's policy, read and checked, and the judging of results by it
+  (the grasp policies QFAAP compares are :mod:`graspaudit.qfaap.policies`, another idea).
 """
 
 from graspaudit.gate.runner import run_gate

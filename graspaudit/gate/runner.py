@@ -1,5 +1,5 @@
 """The gate's runner: every check and scenario a policy names, each in its own process with
-its time limit, judged by the policy into one :class:`~graspaudit.policy.GateReport`.
+its time limit, judged by the policy into one :class:`~graspaudit.gate.policy.GateReport`.
 
 It fails closed: a check that raises (``SystemExit`` too), hangs, crashes natively, returns
 anything but a well-formed result of its own name, or reports a stage under another check's
@@ -15,7 +15,7 @@ from typing import Any, Callable
 from graspaudit.errors import GraspauditError, UnsafeModelError
 from graspaudit.gate.isolation import FORKS, Outcome, forking_threads, portable, run_inline, run_isolated
 from graspaudit.models.registry import LoadOptions
-from graspaudit.policy import GateReport, Policy, apply_policy
+from graspaudit.gate.policy import GateReport, Policy, apply_policy
 from graspaudit.results import Check, CheckResult, Condition, Status, error_result, result_problem
 
 #: seconds a required scenario may run before it is an ERROR (the bundled ones take a minute or two)
