@@ -9,7 +9,7 @@ rectangle whose length is the jaw opening and whose width is half of it.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -17,11 +17,21 @@ import numpy as np
 from graspaudit.imaging import gaussian_filter
 
 if TYPE_CHECKING:
+    import torch
+
     from graspaudit.imaging import FitTransform
-    from graspaudit.models.adapter import RawMaps
 
 PEAK_MIN_DISTANCE_PX = 20
 PEAK_THRESHOLD = 0.2
+
+
+class RawMaps(NamedTuple):
+    """The four network outputs, N×1×H×W tensors: quality, cos 2θ, sin 2θ, width (net units)."""
+
+    quality: torch.Tensor
+    cos2: torch.Tensor
+    sin2: torch.Tensor
+    width: torch.Tensor
 
 
 @dataclass(frozen=True)
@@ -128,7 +138,7 @@ class Decoded:
     grasps: list[Grasp]
 
 
-def decode(raw: "RawMaps", width_scale: float, top_k: int = 5, index: int = 0,
+def decode(raw: RawMaps, width_scale: float, top_k: int = 5, index: int = 0,
            min_distance: int = PEAK_MIN_DISTANCE_PX) -> Decoded:
     """Decode image ``index`` of a batch of raw network outputs."""
     arrays = {name: t[index, 0].detach().cpu().numpy() for name, t in raw._asdict().items()}

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch
@@ -12,19 +12,9 @@ from torch import nn
 
 from graspaudit.contract import InputContract
 from graspaudit.errors import BadInputError
+# RawMaps is defined beside the decoding that reads it; importing it from here keeps working
+from graspaudit.grasp import Prediction, RawMaps, decode
 from graspaudit.imaging import FitTransform, fill_depth_holes, fit_image
-
-if TYPE_CHECKING:
-    from graspaudit.grasp import Prediction
-
-
-class RawMaps(NamedTuple):
-    """The four network outputs, N×1×H×W tensors: quality, cos 2θ, sin 2θ, width (net units)."""
-
-    quality: torch.Tensor
-    cos2: torch.Tensor
-    sin2: torch.Tensor
-    width: torch.Tensor
 
 
 @dataclass(frozen=True)
@@ -153,10 +143,8 @@ class GraspModel:
             depth_t = torch.from_numpy(np.ascontiguousarray(depth_fit, dtype=np.float32))[None, None]
         return rgb_t, depth_t, transform
 
-    def predict(self, rgb: np.ndarray | None, depth_m: np.ndarray | None, top_k: int = 5) -> "Prediction":
+    def predict(self, rgb: np.ndarray | None, depth_m: np.ndarray | None, top_k: int = 5) -> Prediction:
         """Raw camera images to post-processed maps and the top grasps (in image pixels too)."""
-        from graspaudit.grasp import Prediction, decode
-
         rgb_t, depth_t, transform = self.prepare(rgb, depth_m)
         with torch.inference_mode():
             raw = self.forward_images(rgb_t, depth_t)
