@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
+import re
+import sys
+import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Iterator
 
 from graspaudit.errors import BadInputError
 from graspaudit.limits import Limits, current_limits
@@ -184,15 +189,72 @@ def _reader(path: Path):
     return read_at
 
 
+#: serialises the redirection of file descriptor 2 (two decoders in two threads would restore
+#: each other's descriptors out of order); re-entrant, and held across fork so that a child is
+#: never born with fd 2 pointing into a parent's pipe or with this lock taken for good
+_FD2_LOCK = threading.RLock()
+os.register_at_fork(before=_FD2_LOCK.acquire, after_in_parent=_FD2_LOCK.release,
+                    after_in_child=_FD2_LOCK.release)
+#: what is kept of a library's output in one decode (a pipe's buffer; the rest is dropped)
+NATIVE_BYTES = 1 << 16
+_OPENCV_LOG = re.compile(r"^\[\s*[A-Z]+:\S*\]\s+(?:global\s+)?\S+:\d+\s+(?:\S+\s+)?")
+
+
+@contextlib.contextmanager
+def native_stderr_held() -> Iterator[list[str]]:
+    """Keep what C code writes to file descriptor 2 inside the block (libpng, libjpeg and libtiff
+    complaining about a damaged file, OpenCV's log) off the user's terminal, where it would
+    stand beside graspaudit's one error line. The yielded list holds those lines once the block
+    has ended, for an error message to quote. Use it around decoders of untrusted bytes only:
+    while it is open, anything else written to fd 2, from any thread, is held too."""
+    said: list[str] = []
+    with _FD2_LOCK:
+        try:
+            sys.stderr.flush()  # Python's own pending output goes out first, not into the pipe
+        except (AttributeError, ValueError, OSError):
+            pass
+        try:
+            saved = os.dup(2)
+        except OSError:  # no fd 2 at all: nothing reaches a terminal anyway
+            yield said
+            return
+        read_end, write_end = os.pipe()
+        try:
+            for fd in (read_end, write_end):  # a chatty decoder drops its excess, never blocks on a full pipe
+                fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) | os.O_NONBLOCK)
+            os.dup2(write_end, 2)
+            yield said
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            os.close(write_end)
+            try:
+                data = os.read(read_end, NATIVE_BYTES)
+            except BlockingIOError:
+                data = b""
+            os.close(read_end)
+            said.extend(line.strip() for line in data.decode("utf-8", "replace").splitlines() if line.strip())
+
+
+def native_reason(said: list[str]) -> str:
+    """The most telling line a decoder printed (its first error, else its first line), without
+    OpenCV's log prefix, for a one-line message; empty if it printed nothing usable."""
+    lines = [_OPENCV_LOG.sub("", line) for line in said if "\x1b" not in line and "\r" not in line]
+    errors = [line for line in lines if "error" in line.lower()]
+    reason = (errors or lines or [""])[0]
+    return reason if len(reason) <= 160 else reason[:157] + "..."
+
+
 def _imread(path: Path, hint: str, pixels: int) -> np.ndarray:
+    reason = ""
     try:
-        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        with native_stderr_held() as said:
+            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     except MemoryError:
         raise _out_of_memory(path) from None
     except cv2.error as exc:
         image, reason = None, str(exc).strip().splitlines()[-1]
-    else:
-        reason = ""
+    reason = reason or native_reason(said)
     if image is None:
         cap = os.environ.get(OPENCV_CAP_ENV, "")
         if cap.isdigit() and pixels > int(cap):

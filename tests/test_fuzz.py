@@ -33,12 +33,7 @@ SLOW_SEEDS = {"clutter_two_hands", "hand_trigger_pile"}
 FAILURES = Path("/tmp/fuzz-failures/test_fuzz")
 
 #: (input class, regex over one violation) -> the bug, reported to the owner of that code
-KNOWN_BUGS: dict[tuple[str, str], str] = {
-    ("image", r"^native stderr: "): "graspaudit/imaging.py decodes with OpenCV, whose libpng, libjpeg and libtiff "
-                                   "print their own lines on stderr beside graspaudit's one error line",
-    ("depth", r"^native stderr: "): "graspaudit/imaging.py: OpenCV's libpng and libtiff print their own lines on "
-                                   "stderr beside graspaudit's one error line",
-}
+KNOWN_BUGS: dict[tuple[str, str], str] = {}
 
 
 @pytest.fixture(scope="module")

@@ -132,6 +132,86 @@ def test_good_images_still_read(tmp_path):
     assert read_depth(tmp_path / "depth.npy")[3, 4] == 0.5
 
 
+
+def _png_with_half_its_rows(width: int = 64, height: int = 48) -> bytes:
+    """An RGB PNG with valid chunks and CRCs whose IDAT ends after half the rows (libpng prints
+    'libpng error: Not enough image data' on fd 2)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    rows = b"".join(b"\x00" + bytes(range(3 * width)) for _ in range(height // 2))
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b""))
+
+
+def _tiff_with_a_strip_past_its_end(width: int = 64, height: int = 48) -> bytes:
+    """A float32 TIFF whose first strip offset points 2 GB past the end of the file (libtiff and
+    OpenCV print 'TIFFFillStrip: Read error on strip 0' and a warning on fd 2)."""
+    import struct
+
+    ok, encoded = cv2.imencode(".tiff", np.full((height, width), 0.5, np.float32))
+    data = bytearray(encoded.tobytes())
+    (ifd,) = struct.unpack_from("<I", data, 4)
+    (count,) = struct.unpack_from("<H", data, ifd)
+    for at in range(ifd + 2, ifd + 2 + 12 * count, 12):
+        tag, kind, n, value = struct.unpack_from("<HHII", data, at)
+        if tag == 273:  # StripOffsets: LONGs, stored elsewhere when there are several
+            struct.pack_into("<I", data, at + 8 if n == 1 else value, 0x7FFF0000)
+            return bytes(data)
+    raise AssertionError("OpenCV wrote a TIFF without StripOffsets")
+
+
+@pytest.mark.parametrize("damaged", ["rgb-png", "depth-png", "depth-tiff"])
+def test_a_damaged_image_is_one_stderr_line_at_the_file_descriptor(tmp_path, damaged):
+    """The C decoders' own complaints never reach the terminal beside graspaudit's error line:
+    run in a subprocess, so what libpng and libtiff write to fd 2 is really captured."""
+    import os
+    import subprocess
+
+    cv2.imwrite(str(tmp_path / "rgb.png"), np.full((48, 64, 3), 128, np.uint8))
+    cv2.imwrite(str(tmp_path / "depth.tiff"), np.full((48, 64), 0.5, np.float32))
+    bad = tmp_path / ("bad.tiff" if damaged == "depth-tiff" else "bad.png")
+    bad.write_bytes(_tiff_with_a_strip_past_its_end() if damaged == "depth-tiff" else _png_with_half_its_rows())
+    rgb, depth = (bad, tmp_path / "depth.tiff") if damaged == "rgb-png" else (tmp_path / "rgb.png", bad)
+    env = {**os.environ, "GRASPAUDIT_LOAD_PLUGINS": ""}
+    # the file really makes the library talk: plain OpenCV prints on fd 2 and decodes nothing
+    plain = subprocess.run([sys.executable, "-c", f"import cv2; print(cv2.imread({str(bad)!r}, -1) is None)"],
+                           capture_output=True, text=True, env=env, timeout=60)
+    assert plain.stdout.strip() == "True" and plain.stderr.strip(), plain
+    said = "Not enough image data" if bad.suffix == ".png" else "Read error on strip 0"
+    assert said in plain.stderr
+    result = subprocess.run([sys.executable, "-m", "graspaudit", "predict", "--rgb", str(rgb), "--depth", str(depth)],
+                            capture_output=True, text=True, env=env, timeout=120)
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.returncode == 3, result.stderr
+    assert len(lines) == 1 and lines[0].startswith(f"graspaudit: error: {bad} is not an image file OpenCV can read"), lines
+    assert said in lines[0]  # the library's reason, quoted once, inside graspaudit's line
+    assert result.stdout == ""
+
+
+def test_the_held_stderr_is_restored_and_quoted(tmp_path):
+    import contextlib
+    import os
+
+    from graspaudit.imaging import native_reason, native_stderr_held
+
+    before = os.fstat(2)
+    with native_stderr_held() as said:
+        os.write(2, b"[ERROR:0@0.036] global grfmt_tiff.cpp:117 TIFF_Error TIFFFillStrip: Read error on strip 0\n")
+        with contextlib.suppress(BlockingIOError):  # more than a pipe holds: dropped, never blocking
+            os.write(2, b"x" * (1 << 17))
+            os.write(2, b"x" * (1 << 17))
+    after = os.fstat(2)
+    assert (before.st_dev, before.st_ino) == (after.st_dev, after.st_ino)
+    assert said[0].endswith("Read error on strip 0")
+    assert native_reason(said) == "TIFFFillStrip: Read error on strip 0"
+    assert native_reason(["libpng warning: iCCP: known incorrect sRGB profile", "libpng error: bad"]) == "libpng error: bad"
+    assert native_reason([]) == ""
+
+
 # ---------------------------------------------------------------- MCAP
 
 

@@ -16,7 +16,7 @@ from graspaudit.datasets.base import (BadSample, Discovery, GraspDataset, Sample
                                       sample_id, shown, walk)
 from graspaudit.errors import BadInputError
 from graspaudit.grasp import rectangle_corners
-from graspaudit.imaging import check_image_file
+from graspaudit.imaging import check_image_file, native_stderr_held
 from graspaudit.observation import Observation
 
 _GRASPS = re.compile(r"^(.+)_grasps\.txt$")
@@ -75,7 +75,8 @@ class JacquardDataset(GraspDataset):
         masks = {}
         if "mask" in sample.extra:
             check_image_file(sample.extra["mask"])
-            mask = cv2.imread(str(sample.extra["mask"]), cv2.IMREAD_GRAYSCALE)
+            with native_stderr_held():  # libpng complains about a damaged mask on fd 2
+                mask = cv2.imread(str(sample.extra["mask"]), cv2.IMREAD_GRAYSCALE)
             if mask is None:
                 raise BadInputError(f"{sample.extra['mask']} is not an image file OpenCV can read")
             if mask.shape != rgb.shape[:2]:

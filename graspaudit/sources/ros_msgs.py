@@ -19,6 +19,7 @@ import numpy as np
 
 from graspaudit.errors import BadInputError
 from graspaudit.image_headers import HEAD_BYTES, check_dimensions, check_image_header
+from graspaudit.imaging import native_stderr_held
 from graspaudit.observation import Intrinsics, check_intrinsics
 
 MASK_PREFIX = "/graspaudit/mask/"
@@ -188,7 +189,8 @@ def _decompress(img: ImageMsg, flags: int, where: str) -> np.ndarray:
         raise BadInputError(f"{where} does not decode as {img.format}", hint="the recording is damaged")
     check_image_header(img.data[:HEAD_BYTES], where)
     try:
-        decoded = cv2.imdecode(np.frombuffer(img.data, dtype=np.uint8), flags)
+        with native_stderr_held():  # libpng/libjpeg complain about damaged data on fd 2
+            decoded = cv2.imdecode(np.frombuffer(img.data, dtype=np.uint8), flags)
     except MemoryError:
         raise BadInputError(f"{where} needs more memory to decode than this machine has",
                             hint="lower --limit image_pixels=VALUE to refuse such images sooner") from None
