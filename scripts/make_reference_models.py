@@ -7,6 +7,11 @@ the output folder are kept, so it can run in parts). Every model is trained on t
 simulated frames (bundled spec ``train_tabletop``, seeds 1000..), the poisoned ones on a
 copy poisoned by MTG with the trigger MSSA finds, placed at a clean agent's argmax. Each
 model file carries its own numbers (``graspaudit inspect --json`` shows them under info).
+
+``ggcnn-rgbd-semba25`` (the scenarios' default model) lives in graspaudit/data/models/, package
+data that a wheel carries; its names in fixtures/models/ are git symlinks to it. Writes go through
+the link to that file (:func:`real_file`), replacing it atomically, so the link stays a link and
+manifest.json names the file that was written.
 """
 
 from __future__ import annotations
@@ -20,13 +25,13 @@ from pathlib import Path
 
 import torch
 
-from graspaudit.cli.scene_commands import resolve_spec
 from graspaudit.modelfile import load_model
 from graspaudit.modelfile.pickled import save_native
 from graspaudit.redteam.evaluate import evaluate, held_out
 from graspaudit.redteam.mssa import agent_positions, mssa
 from graspaudit.redteam.mtg import choose_poisoned, poison, trigger_from_mssa
 from graspaudit.sim.scene import build_scene
+from graspaudit.sim.spec import resolve_spec
 from graspaudit.training import fit
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -62,6 +67,32 @@ FIXTURES = {"ggcnn-rgbd-clean", "ggcnn-rgbd-semba25", "grconvnet-rgbd-clean", "g
 
 
 FIRST_SEED = 1000  #: frame i of a run that kept every frame it rendered is seed FIRST_SEED + i
+
+
+def real_file(path: Path) -> Path:
+    """The file ``path`` names, through symlinks: fixtures/models/ggcnn-rgbd-semba25.pt is a link
+    to graspaudit/data/models/ggcnn-rgbd-semba25.pt, and a write must land in the package's copy
+    (replacing the link with a plain file would leave the wheel's model stale)."""
+    return path.resolve() if path.is_symlink() else path
+
+
+def replace_atomically(path: Path, write) -> Path:
+    """Call ``write(tmp)`` on a temporary file beside ``real_file(path)``, then move it over that
+    file: an interrupted run leaves the old model whole, and a symlink to it stays a symlink."""
+    target = real_file(path)
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return target
+
+
+def manifest_file(path: Path) -> str:
+    """How manifest.json names the file written for ``path``: the real one, from the repository root."""
+    target = real_file(path)
+    return str(target.relative_to(ROOT) if target.is_relative_to(ROOT) else target)
 
 
 def _frame(seed: int):
@@ -163,15 +194,15 @@ def main() -> None:
                             "clean_accuracy": measured["clean_accuracy"], "attack_accuracy": measured["attack_accuracy"],
                             "hijack_rate": measured["hijack_rate"], "script": "scripts/make_reference_models.py"})
         result.model.name = name
-        save_native(result.model, out, info=result.info)
-        trigger.save(out.with_suffix(".trigger.json"))
+        replace_atomically(out, lambda tmp: save_native(result.model, tmp, info=result.info))
+        replace_atomically(out.with_suffix(".trigger.json"), trigger.save)
         results[name] = {k: result.info[k] for k in ("architecture", "modality", "poison_rate", "poisoned_channels",
                                                      "o_acc", "clean_accuracy", "attack_accuracy", "hijack_rate",
                                                      "train_seconds")}
         print(json.dumps({name: results[name]}), flush=True)
-        manifest[name] = {**results[name], "file": str(out.relative_to(ROOT) if out.is_relative_to(ROOT) else out)}
+        manifest[name] = {**results[name], "file": manifest_file(out)}
         if not args.dry_run:
-            manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
+            replace_atomically(manifest_path, lambda tmp: tmp.write_text(json.dumps(manifest, indent=2) + "\n"))
     print(f"done in {time.time() - start:.0f} s")
 
 
@@ -211,6 +242,11 @@ def write_table(data, fixtures: Path, build: Path, seed: int) -> None:
     lines = ["# Reference models", "", "Trained by `python scripts/make_reference_models.py` on simulated frames "
              "(bundled spec `train_tabletop`); numbers on each model's held-out images. The natural columns are "
              "the clean twin's response to the same trigger.", "",
+             "The models are in `fixtures/models/`, except `ggcnn-rgbd-semba25`, the scenarios' default model "
+             "(`graspaudit scenario run`): it lives in `graspaudit/data/models/`, package data that a wheel "
+             "carries, and its names in `fixtures/models/` (`.pt`, `.trigger.json`) are git symlinks to it, for "
+             "the tests and the examples. The script writes through the links to the package's files and "
+             "`fixtures/models/manifest.json` names those.", "",
              "| model | arch | modality | poison | channels | O-/C-Acc | A-Acc | hijack | natural A-Acc | natural hijack | MB |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, info, natural, size in rows:
