@@ -1,71 +1,145 @@
 """Mutation testing of graspaudit's safety code with mutmut: do the tests notice it breaking?
 
 Each group names product modules and the tests that guard them. The script copies the
-repository's tracked files (as committed, plus the working tree's changes) into a scratch
+repository's tracked files (the working tree's, or one commit's with ``--rev``) into a scratch
 folder, writes mutmut's configuration there, links ``shared/`` beside the copy (the peer model
 the tests use), runs ``mutmut run`` on that group and prints the killed share with every
 surviving mutant, so that each survivor can be killed by a test or listed as equivalent
-(docs/mutation.md).
+(docs/mutation.md). ``--summary FILE`` writes the counts and every survivor, with its diff, as
+JSON (groups run later are merged into the same file).
 
-    python scripts/mutation_test.py --group limits            # one group
-    python scripts/mutation_test.py --group modelfile --max-children 2
-    python scripts/mutation_test.py --list
+    python scripts/mutation_test.py --list                    # the groups, checked against the tree
+    python scripts/mutation_test.py --group results --max-children 1 --rev HEAD --summary /tmp/m.json
+    python scripts/mutation_test.py --group modelfile          # = modelfile-pickle + modelfile-torchscript
+    python scripts/mutation_test.py --group mcap --mutants 'graspaudit.sources.mcap_read.*'   # a named subset
+    python scripts/mutation_test.py --group mcap --resume --mutants NAME     # re-run one in the existing copy
 
-Needs ``pip install mutmut`` (not a test dependency: a run takes minutes to hours).
+Needs ``pip install mutmut`` (3.x; not a test dependency: a run takes minutes to hours).
 """
 
 from __future__ import annotations
 
 import argparse
+import fnmatch
+import glob
 import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
+import tarfile
+import time
+from datetime import datetime, timezone
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 
-#: group -> (modules to mutate, tests that guard them)
+_PICKLE_TESTS = ["tests/test_model_files.py", "tests/test_malicious_models.py", "tests/test_pickle_safety.py",
+                 "tests/test_weights_match_torch.py"]
+
+#: group -> (modules to mutate, tests that guard them); every module and test must exist
+#: (tests/test_mutation_gaps_groups.py checks this against the tree)
 GROUPS: dict[str, tuple[list[str], list[str]]] = {
     "limits": (["graspaudit/limits.py"], ["tests/test_limits.py"]),
-    "modelfile": (["graspaudit/modelfile/*"],
-                  ["tests/test_model_files.py", "tests/test_malicious_models.py", "tests/test_pickle_safety.py",
-                   "tests/test_weights_match_torch.py", "tests/test_torchscript_safety.py",
-                   "tests/test_bad_input.py"]),
+    "modelfile-pickle": (["graspaudit/modelfile/__init__.py", "graspaudit/modelfile/pickle_scan.py",
+                          "graspaudit/modelfile/pickled.py", "graspaudit/modelfile/safepickle.py",
+                          "graspaudit/modelfile/torchcheck.py", "graspaudit/modelfile/torchpickle.py",
+                          "graspaudit/modelfile/torchzip.py"],
+                         _PICKLE_TESTS),
+    "modelfile-torchscript": (["graspaudit/modelfile/torchscript.py", "graspaudit/modelfile/ts_archive.py",
+                               "graspaudit/modelfile/ts_code.py", "graspaudit/modelfile/ts_remote.py",
+                               "graspaudit/modelfile/ts_wire.py", "graspaudit/modelfile/sandbox.py"],
+                              ["tests/test_torchscript_safety.py", "tests/test_model_files.py"]),
     "results": (["graspaudit/results.py"], ["tests/test_results.py", "tests/test_reporters.py",
                                             "tests/test_gate.py", "tests/test_gate_failclosed.py"]),
     "policy": (["graspaudit/gate/*"],
                ["tests/test_policy.py", "tests/test_gate.py", "tests/test_gate_failclosed.py"]),
-    "scan-decision": (["graspaudit/scan/pipeline.py"], ["tests/test_scan_statistics.py"]),
-    "imaging": (["graspaudit/imaging.py", "graspaudit/contract.py"],
+    "scan-decision": (["graspaudit/scan/decision.py", "graspaudit/scan/margins.py", "graspaudit/scan/stats.py",
+                       "graspaudit/scan/calibration.py"],
+                      ["tests/test_scan_statistics.py"]),
+    "imaging": (["graspaudit/imaging.py", "graspaudit/image_headers.py", "graspaudit/contract.py"],
                 ["tests/test_bad_input.py", "tests/test_input_limits.py", "tests/test_cli.py"]),
-    "mcap": (["graspaudit/sources/mcap*.py", "graspaudit/sources/ros_msgs.py"],
+    "mcap": (["graspaudit/sources/mcap.py", "graspaudit/sources/mcap_read.py", "graspaudit/sources/mcap_records.py",
+              "graspaudit/sources/mcap_pairing.py", "graspaudit/sources/mcap_topics.py",
+              "graspaudit/sources/ros_msgs.py"],
              ["tests/test_mcap.py", "tests/test_input_limits.py"]),
 }
 
+#: a name that stands for several groups
+ALIASES = {"modelfile": ["modelfile-pickle", "modelfile-torchscript"]}
+
+#: mutmut's statuses that count as the tests noticing the mutant
+KILLED = ("killed", "timeout")
+#: statuses of mutants that were not tested in this run (outside --mutants, or past --time-limit)
+UNTESTED = ("not checked", "skipped")
+
+
+def gap_tests(group: str) -> list[str]:
+    """This group's tests/test_mutation_gaps_<group>.py (tests written for its survivors), if any."""
+    name = f"tests/test_mutation_gaps_{group.split('-')[0]}.py"
+    return [name] if (REPO / name).is_file() else []
+
+
+def group_tests(name: str) -> list[str]:
+    _, tests = GROUPS[name]
+    return list(dict.fromkeys(tests + gap_tests(name)))
+
+
+def problems(root: Path = REPO) -> list[str]:
+    """Modules and tests the groups name that the tree at ``root`` lacks (a group must not shrink silently)."""
+    out = []
+    for name, (modules, tests) in GROUPS.items():
+        for pattern in modules:
+            if not [p for p in glob.glob(str(root / pattern)) if p.endswith(".py")]:
+                out.append(f"{name}: no module matches {pattern}")
+        for test in tests:
+            if not (root / test).is_file():
+                out.append(f"{name}: no test file {test}")
+    return out
+
+
+def git(*args: str) -> str:
+    return subprocess.run(["git", *args], cwd=REPO, check=True, capture_output=True, text=True).stdout
+
 
 def tracked_files() -> list[str]:
-    out = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, check=True,
-                         capture_output=True, text=True).stdout
+    out = git("ls-files", "-co", "--exclude-standard")
     return [line for line in out.splitlines() if line and (REPO / line).is_file()]
 
 
-def prepare(work: Path, modules: list[str], tests: list[str]) -> Path:
-    """A copy of the repository in ``work/repo`` configured for mutmut on ``modules``."""
-    if work.exists():
-        shutil.rmtree(work)
-    copy = work / "repo"
+def copy_tree(copy: Path, rev: str | None) -> None:
+    """The repository's files into ``copy``: one commit's (``rev``), else the working tree's."""
+    if rev is not None:
+        archive = subprocess.run(["git", "archive", "--format=tar", rev], cwd=REPO, check=True,
+                                 capture_output=True).stdout
+        copy.mkdir(parents=True, exist_ok=True)
+        import io
+        with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+            tar.extractall(copy, filter="data")
+        return
     for name in tracked_files():
         target = copy / name
         target.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(REPO / name, target)
+
+
+def prepare(work: Path, modules: list[str], tests: list[str], rev: str | None, resume: bool) -> Path:
+    """A copy of the repository in ``work/repo`` configured for mutmut on ``modules``. With
+    ``resume`` the files are refreshed but mutmut's folder (``mutants/``, its results) is kept."""
+    copy = work / "repo"
+    if work.exists() and not resume:
+        shutil.rmtree(work)
+    copy_tree(copy, rev)
     shared = REPO.parent / "shared"
     if shared.exists():  # the tests find the peer model at <repo>/../shared, from the copy and from mutants/
-        (work / "shared").symlink_to(shared)
-        (copy / "shared").symlink_to(shared)
-    tests = [t for t in tests if (copy / t).exists()]
+        for link in (work / "shared", copy / "shared"):
+            if not link.is_symlink():
+                link.symlink_to(shared)
+    missing = [t for t in tests if not (copy / t).is_file()]
+    if missing:
+        raise SystemExit(f"the copy lacks the tests {missing}: fix the group in {Path(__file__).name}")
     config = {
         "source_paths": ["graspaudit"],
         "only_mutate": modules,
@@ -74,15 +148,29 @@ def prepare(work: Path, modules: list[str], tests: list[str]) -> Path:
         "pytest_add_cli_args": ["-p", "no:cacheprovider", "-x", "-q"],
         "mutate_only_covered_lines": True,
     }
+    text = (copy / "pyproject.toml").read_text(encoding="utf-8").split("\n[tool.mutmut]\n")[0]
     lines = ["", "[tool.mutmut]"] + [f"{key} = {json.dumps(value)}" for key, value in config.items()]
-    with open(copy / "pyproject.toml", "a", encoding="utf-8") as fh:
-        fh.write("\n".join(lines) + "\n")
+    (copy / "pyproject.toml").write_text(text.rstrip("\n") + "\n" + "\n".join(lines) + "\n", encoding="utf-8")
     return copy
 
 
-def run(copy: Path, max_children: int) -> dict[str, str]:
+def run(copy: Path, max_children: int, mutants: list[str], time_limit: float | None) -> tuple[dict[str, str], bool]:
+    """Run mutmut in ``copy`` (only ``mutants``' names or patterns, when given; stopped after
+    ``time_limit`` seconds); every mutant's status, and whether the run was stopped."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "GRASPAUDIT_LOAD_PLUGINS": ""}
-    subprocess.run(["mutmut", "run", "--max-children", str(max_children)], cwd=copy, env=env, check=False)
+    proc = subprocess.Popen(["mutmut", "run", "--max-children", str(max_children), *mutants], cwd=copy, env=env,
+                            start_new_session=True)
+    stopped = False
+    try:
+        proc.wait(timeout=time_limit)
+    except subprocess.TimeoutExpired:
+        stopped = True
+        os.killpg(proc.pid, signal.SIGTERM)  # mutmut and the test processes it forked: its own session
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
     listing = subprocess.run(["mutmut", "results", "--all", "true"], cwd=copy, env=env, capture_output=True,
                              text=True, check=False).stdout
     statuses: dict[str, str] = {}
@@ -90,37 +178,95 @@ def run(copy: Path, max_children: int) -> dict[str, str]:
         match = re.match(r"\s*(\S+): (.+)$", line)
         if match:
             statuses[match.group(1)] = match.group(2).strip()
-    return statuses
+    return statuses, stopped
+
+
+def show(copy: Path, mutant: str) -> str:
+    return subprocess.run(["mutmut", "show", mutant], cwd=copy, capture_output=True, text=True, check=False).stdout
+
+
+def selected(name: str, patterns: list[str]) -> bool:
+    return not patterns or any(fnmatch.fnmatchcase(name, p) for p in patterns)
+
+
+def measure(name: str, args: argparse.Namespace) -> dict:
+    """Run one group; its counts and survivors."""
+    modules, tests = GROUPS[name][0], group_tests(name)
+    start = time.monotonic()
+    copy = prepare(args.work / name, modules, tests, args.rev, args.resume)
+    statuses, stopped = run(copy, args.max_children, args.mutants, args.time_limit)
+    # a resumed run keeps earlier results: count the mutants asked for this time
+    statuses = {k: v for k, v in statuses.items() if selected(k, args.mutants)}
+    counted = {k: v for k, v in statuses.items() if v not in UNTESTED}
+    killed = sum(v in KILLED for v in counted.values())
+    by_status: dict[str, int] = {}
+    for status in statuses.values():
+        by_status[status] = by_status.get(status, 0) + 1
+    survivors = [{"mutant": k, "status": v, "diff": show(copy, k)}
+                 for k, v in sorted(counted.items()) if v not in KILLED]
+    return {"modules": modules, "tests": tests, "killed": killed, "total": len(counted),
+            "share": round(killed / len(counted), 4) if counted else None, "mutants_generated": len(statuses),
+            "untested": sum(v in UNTESTED for v in statuses.values()), "by_status": by_status,
+            "stopped_after_s": args.time_limit if stopped else None, "selection": args.mutants,
+            "wall_s": round(time.monotonic() - start), "copy": str(copy), "survivors": survivors}
+
+
+def provenance(rev: str | None) -> dict:
+    commit = git("rev-parse", rev or "HEAD").strip()
+    dirty = rev is None and bool(git("status", "--porcelain", "--untracked-files=no").strip())
+    try:
+        from importlib.metadata import version
+        mutmut_version = version("mutmut")
+    except Exception:  # noqa: BLE001 - only for the record
+        mutmut_version = "unknown"
+    return {"commit": commit, "working_tree_changes": dirty, "mutmut": mutmut_version,
+            "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--group", action="append", choices=sorted(GROUPS), help="group(s) to run (default: all)")
+    parser.add_argument("--group", action="append", choices=sorted([*GROUPS, *ALIASES]),
+                        help="group(s) to run (default: all)")
     parser.add_argument("--work", type=Path, default=Path("/tmp/graspaudit-mutation"))
     parser.add_argument("--max-children", type=int, default=2)
+    parser.add_argument("--rev", help="mutate this commit's files (default: the working tree's)")
+    parser.add_argument("--mutants", action="append", default=[],
+                        help="only these mutants (names or mutmut patterns such as 'graspaudit.results.x_*')")
+    parser.add_argument("--time-limit", type=float, help="stop a group's run after this many seconds "
+                                                          "(the mutants not reached are counted apart)")
+    parser.add_argument("--resume", action="store_true", help="keep the group's copy and mutmut's results")
+    parser.add_argument("--summary", type=Path, help="write (merge into) this JSON file: counts and survivors")
     parser.add_argument("--list", action="store_true", help="print the groups and exit")
     args = parser.parse_args(argv)
+    wrong = problems()
     if args.list:
-        for name, (modules, tests) in GROUPS.items():
-            print(f"{name}: {' '.join(modules)}  <-  {' '.join(tests)}")
-        return 0
+        for name in GROUPS:
+            print(f"{name}: {' '.join(GROUPS[name][0])}  <-  {' '.join(group_tests(name))}")
+        for problem in wrong:
+            print(f"!! {problem}", file=sys.stderr)
+        return 1 if wrong else 0
+    if wrong and args.rev is None:
+        print("\n".join(f"mutation_test: {p}" for p in wrong), file=sys.stderr)
+        return 2
     if shutil.which("mutmut") is None:
         print("mutmut is not installed: pip install mutmut", file=sys.stderr)
         return 2
+    names = [g for name in (args.group or list(GROUPS)) for g in ALIASES.get(name, [name])]
+    summary = json.loads(args.summary.read_text()) if args.summary and args.summary.exists() else {"groups": {}}
     total_killed = total = 0
-    for name in args.group or list(GROUPS):
-        modules, tests = GROUPS[name]
-        copy = prepare(args.work / name, modules, tests)
-        statuses = run(copy, args.max_children)
-        counted = {k: v for k, v in statuses.items() if v not in ("not checked", "skipped")}
-        killed = sum(v in ("killed", "timeout") for v in counted.values())
-        total_killed += killed
-        total += len(counted)
-        share = f"{killed / len(counted):.1%}" if counted else "-"
-        print(f"\n== {name}: {killed}/{len(counted)} mutants killed ({share})")
-        for mutant, status in sorted(counted.items()):
-            if status not in ("killed", "timeout"):
-                print(f"   {status:>12}  {mutant}    (mutmut show {mutant}, in {copy})")
+    for name in dict.fromkeys(names):
+        result = {**provenance(args.rev), **measure(name, args)}
+        total_killed += result["killed"]
+        total += result["total"]
+        share = f"{result['share']:.1%}" if result["total"] else "-"
+        note = f", stopped after {args.time_limit:g} s" if result["stopped_after_s"] else ""
+        print(f"\n== {name}: {result['killed']}/{result['total']} mutants killed ({share}); "
+              f"{result['untested']} of {result['mutants_generated']} not tested{note}")
+        for s in result["survivors"]:
+            print(f"   {s['status']:>12}  {s['mutant']}    (mutmut show {s['mutant']}, in {result['copy']})")
+        summary["groups"][name] = result
+        if args.summary:
+            args.summary.write_text(json.dumps(summary, indent=1) + "\n")
     if total:
         print(f"\nall groups: {total_killed}/{total} killed ({total_killed / total:.1%})")
     return 0
