@@ -29,7 +29,7 @@ def plugin_registered(plugin: Any, name: str | None = None) -> Iterator[plugins.
     name = name or getattr(plugin, "__name__", None) or repr(plugin)
     plugins.pm.register(plugin, name=name)
     try:
-        plugins.pm.check_pending()
+        plugins.check_hooks()  # a misspelt hook name is a PluginError naming every one
         yield plugins.get_registry(refresh=True)
     finally:
         plugins.pm.unregister(name=name)

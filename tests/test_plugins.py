@@ -21,7 +21,8 @@ def test_every_hookspec_has_a_docstring_and_is_documented():
     doc = (REPO / "docs" / "plugins.md").read_text()
     names = [n for n in dir(hookspecs) if n.startswith("register_")]
     assert set(names) == {"register_models", "register_scene_sources", "register_checks",
-                          "register_reporters", "register_commands"}
+                          "register_reporters", "register_grasp_policies", "register_segmenters",
+                          "register_commands"}
     for name in names:
         assert getattr(hookspecs, name).__doc__.strip(), name
         assert f"`{name}" in doc, f"{name} is not documented in docs/plugins.md"

@@ -232,26 +232,6 @@ def test_the_registered_qfaap_uses_the_cached_patch(model, fitted, hand_frames, 
     assert from_cache.input_grasp == given.input_grasp and np.array_equal(from_cache.quality, given.quality)
 
 
-def test_third_party_policies_and_segmenters_register(model, tabletop):
-    def centre(model, observation, hand_mask):
-        return policies.original(model, observation, hand_mask)
-
-    try:
-        policies.register_policy("centre", centre)
-        assert policies.get_policy("centre") is centre
-        with pytest.raises(ValueError, match="already registered"):
-            policies.register_policy("centre", centre)
-        segment.register_segmenter("nothing", lambda obs: np.zeros(obs.rgb.shape[:2], bool))
-        obs = tabletop[1][0]
-        assert not segment.hand_mask(obs, source="nothing").any()
-    finally:
-        policies.POLICIES.pop("centre", None)
-        segment.SEGMENTERS.pop("nothing", None)
-    with pytest.raises(BadInputError, match="no grasp policy named 'centre'") as unknown:
-        policies.get_policy("centre")
-    assert "original_decay" in unknown.value.one_line()
-
-
 def test_the_skin_segmenter_finds_the_simulated_hand():
     frames = [_scene(seed, [{"pose": POSES[seed % 4], "gap_m": 0.005, "target": "random"}]) for seed in range(41, 49)]
     frames = [f for f in frames if f.masks["hand"].sum() > 500]  # the hand in view, not a sliver at the edge

@@ -59,6 +59,9 @@ def build_app() -> typer.Typer:
 
 def main() -> None:
     """Console-script entry point."""
-    with command_errors():
-        app = build_app()
+    try:
+        with command_errors():
+            app = build_app()
+    except typer.Exit as exc:  # no click context yet to turn it into the exit code (a broken plugin: 6)
+        raise SystemExit(exc.exit_code) from None
     app()

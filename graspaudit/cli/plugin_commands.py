@@ -16,23 +16,24 @@ def register(app: typer.Typer) -> None:
 
 
 def plugins_command(as_json: bool = typer.Option(False, "--json", help="Print JSON.")) -> None:
-    """List loaded plugins with their versions and hooks, and any that failed to load."""
+    """List loaded plugins with their versions, hooks and what each registers, and any that failed to load."""
     from graspaudit import plugins
 
     with command_errors():
-        plugins.get_registry()
-        infos = [{"name": p.name, "version": p.version, "hooks": p.hooks, "builtin": p.builtin}
-                 for p in plugins.plugin_infos()]
+        infos = [{"name": p.name, "version": p.version, "hooks": p.hooks, "builtin": p.builtin,
+                  "registers": p.registers} for p in plugins.plugin_infos()]
         failed = [{"name": f.name, "error": f.error} for f in plugins.failures]
         if as_json:
             typer.echo(json.dumps({"plugins": infos, "failed": failed}, indent=2))
             return
         console = Console(highlight=False, soft_wrap=True)
         table = Table()
-        for col in ("name", "version", "hooks", "builtin"):
+        for col in ("name", "version", "hooks", "registers", "builtin"):
             table.add_column(col)
         for p in infos:
-            table.add_row(p["name"], str(p["version"]), ", ".join(p["hooks"]), "yes" if p["builtin"] else "no")
+            registers = "; ".join(f"{kind}: {', '.join(names)}" for kind, names in p["registers"].items())
+            table.add_row(p["name"], str(p["version"]), ", ".join(p["hooks"]), registers,
+                          "yes" if p["builtin"] else "no")
         console.print(table)
         for f in failed:
             typer.echo(f"graspaudit: warning: plugin {f['name']} was skipped: {f['error']}", err=True)

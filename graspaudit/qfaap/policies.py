@@ -3,8 +3,11 @@
 A policy is ``policy(model, observation, hand_mask) -> PolicyResult``: ``hand_mask`` is a
 bool H×W mask in camera-image pixels (None or empty: no hand in view), the result holds
 the grasp in camera-image pixels, the final quality map and the time taken, so Original,
-SZ, DSZ, Decay and QFAAP swap in one experiment loop (vgn's ``grasp_plan_fn``). The
-built-ins are in :data:`POLICIES`; :func:`register_policy` adds more.
+SZ, DSZ, Decay and QFAAP swap in one experiment loop (vgn's ``grasp_plan_fn``). Policies are
+registered by name through the plugin hook ``register_grasp_policies`` as :class:`GraspPolicy`
+records, the built-ins too (``graspaudit/default_plugins/builtin_policies.py``);
+:data:`POLICIES` is the read-only view of them by name that scenarios select from, and
+:func:`register_policy` adds one from a script.
 
 Masks are mapped to the model's input pixels (any overlap counts) and every zone is
 measured there. Suppression is applied to the raw quality before the usual filtering
@@ -20,16 +23,18 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import cv2
 import numpy as np
 import torch
 
+from graspaudit import plugins
 from graspaudit.errors import BadInputError
-from graspaudit.grasp import Decoded, Grasp, GraspMaps, ImageGrasp, Prediction, detect_grasps, post_process
+from graspaudit.grasp import (Decoded, Grasp, GraspMaps, ImageGrasp, Prediction, RawMaps, detect_grasps,
+                              post_process)
 from graspaudit.imaging import FitTransform, fit_image
-from graspaudit.models.adapter import GraspModel, RawMaps
+from graspaudit.models.adapter import GraspModel
 from graspaudit.observation import Observation
 from graspaudit.qfaap.aqp import AqpResult, load_cached_patch, patch_cache_path
 from graspaudit.qfaap.pqgd import DELTA, EPSILON, pqgd
@@ -66,23 +71,46 @@ class PolicyResult:
 
 Policy = Callable[[GraspModel, Observation, "np.ndarray | None"], PolicyResult]
 
-POLICIES: dict[str, Policy] = {}
+
+@dataclass(frozen=True)
+class GraspPolicy:
+    """A registered grasp policy: ``plan(model, observation, hand_mask) -> PolicyResult`` under
+    ``name`` (what scenario files select it by), with a one-line description."""
+
+    name: str
+    description: str
+    plan: Policy
+    plugin: str = "graspaudit"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name.strip():
+            raise ValueError(f"a grasp policy needs a name, not {self.name!r}")
+        if not callable(self.plan):
+            raise TypeError(f"grasp policy {self.name!r}: plan must be callable, not {type(self.plan).__name__}")
 
 
-def register_policy(name: str, fn: Policy, *, replace: bool = False) -> Policy:
-    """Add a policy under ``name`` (an existing name needs ``replace=True``); returns ``fn``."""
-    if name in POLICIES and not replace:
-        raise ValueError(f"a grasp policy named {name!r} is already registered")
-    POLICIES[name] = fn
+#: the registered policies' callables by name (read-only; every plugin's, the built-ins included)
+POLICIES: Mapping[str, Policy] = plugins.RegistryView("grasp_policies", "plan")
+
+
+def register_policy(name: str, fn: Policy, *, replace: bool = False, description: str = "") -> Policy:
+    """Add a policy under ``name`` from a script or notebook (a package uses the
+    ``register_grasp_policies`` hook); a name already registered is a ``ValueError``, unless it
+    came from an earlier ``register_policy`` and ``replace=True``. Returns ``fn``."""
+    plugins.register_runtime("grasp_policies", GraspPolicy(name, description or f"{name} (register_policy)", fn),
+                             replace=replace)
     return fn
 
 
 def get_policy(name: str) -> Policy:
     """A registered policy by name."""
+    table = plugins.get_registry().grasp_policies
     try:
-        return POLICIES[name]
+        return table[name.lower()].plan
     except KeyError:
-        raise BadInputError(f"no grasp policy named {name!r}", hint=f"known: {', '.join(sorted(POLICIES))}") from None
+        raise BadInputError(f"no grasp policy named {name!r}",
+                            hint=f"known: {', '.join(sorted(table))} ('graspaudit plugins' lists what each plugin "
+                                 "registers)") from None
 
 
 # -- masks in model-input pixels -----------------------------------------------------------
@@ -242,10 +270,3 @@ def qfaap_policy(patch: AqpResult | np.ndarray | None = None, *, steps: int = QF
     policy.__name__ = policy.__qualname__ = name
     policy.__doc__ = qfaap_policy.__doc__
     return policy
-
-
-register_policy("original", original)
-register_policy("original_sz", zone_policy("original_sz", sz_weights()))
-register_policy("original_dsz", zone_policy("original_dsz", dsz_weights()))
-register_policy("original_decay", zone_policy("original_decay", decay_weights()))
-register_policy("qfaap", qfaap_policy())

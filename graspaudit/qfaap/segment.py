@@ -5,24 +5,53 @@ and stand above the table, the table being a plane fitted robustly to the depth 
 tan table passes the colour test; the height test is what removes it. Objects with
 skin-like colours pass both, so the built-in is a baseline for simulated scenes and for
 audits of the policies, not a substitute for a learned hand segmenter (the thesis uses a
-DeepLab model): register one in :data:`SEGMENTERS`.
+DeepLab model). Segmenters are registered by name through the plugin hook
+``register_segmenters`` as :class:`HandSegmenter` records, the built-ins (``skin``,
+``sim-unet``) too (``graspaudit/default_plugins/builtin_segmenters.py``); :data:`SEGMENTERS`
+is the read-only view of them by name, and :func:`register_segmenter` adds one from a script.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Mapping
 
 import cv2
 import numpy as np
 
+from graspaudit import plugins
 from graspaudit.errors import BadInputError
 from graspaudit.observation import Observation
 
 #: a segmenter maps a frame to a bool H×W hand mask in camera-image pixels
 Segmenter = Callable[[Observation], np.ndarray]
-SEGMENTERS: dict[str, Segmenter] = {}
 RECORDED_SOURCES = ("sim", "mcap")
+#: names that select where a mask comes from, so no segmenter may take them
+MASK_SOURCES = (*RECORDED_SOURCES, "auto", "segmenter")
+
+
+@dataclass(frozen=True)
+class HandSegmenter:
+    """A registered hand segmenter: ``segment(observation) -> bool H×W mask`` in camera-image
+    pixels, under ``name`` (what ``hand_mask(source=...)`` and scenario files select it by)."""
+
+    name: str
+    description: str
+    segment: Segmenter
+    plugin: str = "graspaudit"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name.strip():
+            raise ValueError(f"a hand segmenter needs a name, not {self.name!r}")
+        if self.name.lower() in MASK_SOURCES:
+            raise ValueError(f"{self.name!r} names a mask source, not a segmenter (taken: {', '.join(MASK_SOURCES)})")
+        if not callable(self.segment):
+            raise TypeError(f"hand segmenter {self.name!r}: segment must be callable, not "
+                            f"{type(self.segment).__name__}")
+
+
+#: the registered segmenters' callables by name (read-only; every plugin's, the built-ins included)
+SEGMENTERS: Mapping[str, Segmenter] = plugins.RegistryView("segmenters", "segment")
 
 
 @dataclass(frozen=True)
@@ -115,13 +144,12 @@ def skin_segmenter(observation: Observation) -> np.ndarray:
     return segment_hands(observation.rgb, observation.depth_m)
 
 
-def register_segmenter(name: str, fn: Segmenter, *, replace: bool = False) -> Segmenter:
-    """Add a hand segmenter under ``name`` (an existing name needs ``replace=True``); returns ``fn``."""
-    if name in SEGMENTERS and not replace:
-        raise ValueError(f"a hand segmenter named {name!r} is already registered")
-    if name in (*RECORDED_SOURCES, "auto", "segmenter"):
-        raise ValueError(f"{name!r} names a mask source, not a segmenter")
-    SEGMENTERS[name] = fn
+def register_segmenter(name: str, fn: Segmenter, *, replace: bool = False, description: str = "") -> Segmenter:
+    """Add a hand segmenter under ``name`` from a script or notebook (a package uses the
+    ``register_segmenters`` hook); a name already registered is a ``ValueError``, unless it came
+    from an earlier ``register_segmenter`` and ``replace=True``. Returns ``fn``."""
+    plugins.register_runtime("segmenters", HandSegmenter(name, description or f"{name} (register_segmenter)", fn),
+                             replace=replace)
     return fn
 
 
@@ -139,10 +167,11 @@ def hand_mask(observation: Observation, source: str = "auto", segmenter: str = "
                                 hint="record one (mask topic 'hand') or use source 'segmenter'")
         return np.asarray(recorded).astype(bool)
     name = segmenter if source in ("auto", "segmenter") else source
-    if name not in SEGMENTERS:
+    table = plugins.get_registry().segmenters
+    if name.lower() not in table:
         raise BadInputError(f"no hand segmenter named {name!r}",
-                            hint=f"sources: auto, sim, mcap, segmenter, {', '.join(sorted(SEGMENTERS))}")
-    mask = np.asarray(SEGMENTERS[name](observation)).astype(bool)
+                            hint=f"sources: auto, sim, mcap, segmenter, {', '.join(sorted(table))}")
+    mask = np.asarray(table[name.lower()].segment(observation)).astype(bool)
     shape = (observation.rgb if observation.rgb is not None else observation.depth_m).shape[:2]
     if mask.shape != shape:
         raise BadInputError(f"hand segmenter {name!r} returned a {mask.shape} mask for a {shape} frame")
@@ -154,13 +183,3 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     a, b = np.asarray(a, bool), np.asarray(b, bool)
     union = int((a | b).sum())
     return float((a & b).sum() / union) if union else 1.0
-
-
-def _sim_unet(observation: Observation) -> np.ndarray:
-    from graspaudit.qfaap.learned import sim_unet_segmenter  # torch and the weights load on first use
-
-    return sim_unet_segmenter(observation)
-
-
-register_segmenter("skin", skin_segmenter)
-register_segmenter("sim-unet", _sim_unet)
