@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import os
 import re
 import sys
@@ -221,7 +220,7 @@ def native_stderr_held() -> Iterator[list[str]]:
         read_end, write_end = os.pipe()
         try:
             for fd in (read_end, write_end):  # a chatty decoder drops its excess, never blocks on a full pipe
-                fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) | os.O_NONBLOCK)
+                os.set_blocking(fd, False)
             os.dup2(write_end, 2)
             yield said
         finally:

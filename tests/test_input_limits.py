@@ -212,6 +212,27 @@ def test_the_held_stderr_is_restored_and_quoted(tmp_path):
     assert native_reason([]) == ""
 
 
+
+def test_a_torchscript_model_over_the_memory_ceiling_at_load_names_the_limit(tmp_path):
+    """The worker running out of its memory ceiling while torch loads the archive is the limit
+    model_memory_bytes (how to raise it), not 'a damaged archive'."""
+    import torch
+
+    from graspaudit.modelfile import load_model
+    from graspaudit.modelfile.torchscript import export
+    from graspaudit.models.architectures.ggcnn import GGCNN
+
+    torch.manual_seed(0)
+    contract = InputContract(modality="rgbd", channel_order="DRGB", input_size=(48, 48))
+    path = export(GGCNN(input_channels=4).eval(), contract, tmp_path / "ts.pt", name="ts")
+    with limits_overridden(model_memory_bytes=1 << 20), pytest.raises(LimitExceeded) as info:
+        load_model(path)
+    assert info.value.limit == "model_memory_bytes"
+    assert info.value.one_line().startswith("loading model ts in its sandboxed worker exceeds the limit "
+                                            "model_memory_bytes")
+    assert load_model(path).contract.input_size == (48, 48)  # within the default ceiling it loads
+
+
 # ---------------------------------------------------------------- MCAP
 
 

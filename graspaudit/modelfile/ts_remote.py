@@ -57,6 +57,8 @@ class ModelRunner:
             raise died_error(self.name, "load", died, ceiling, "model_cpu_s") from None
         if "error" in reply:
             worker.close()
+            if reply["error"] == "memory":  # the worker's ceiling, not a damaged file
+                raise LimitExceeded(f"loading model {self.name} in its sandboxed worker", "model_memory_bytes")
             raise BadInputError(f"{self.name} is a damaged TorchScript archive (torch cannot load it: "
                                 f"{_line(reply.get('message'))})")
         refused = refused_node_kinds(str(k) for k in reply.get("kinds", []))
