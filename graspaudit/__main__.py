@@ -1,3 +1,8 @@
-from graspaudit.cli import main
+"""``python -m graspaudit``: the command line (``graspaudit.testing`` builds its app from here too)."""
 
-main()
+from graspaudit.cli import build_app, main
+
+__all__ = ["build_app", "main"]
+
+if __name__ == "__main__":
+    main()

@@ -40,7 +40,8 @@ def run_cli(args: Sequence[str]) -> Any:
     """Invoke ``graspaudit ARGS`` in-process (typer's CliRunner); returns the click Result."""
     from typer.testing import CliRunner
 
-    from graspaudit.cli import build_app
+    # through the entry point, as ``python -m graspaudit`` runs it: the library does not import the CLI
+    from graspaudit.__main__ import build_app
 
     return CliRunner().invoke(build_app(), list(args))
 
