@@ -11,27 +11,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Iterator
 
+import cv2
+import numpy as np
+
 from graspaudit.errors import BadInputError
-from graspaudit.limits import Limits, current_limits
+from graspaudit.image_headers import HEAD_BYTES, SUPPORTED, check_image_header, check_npy_header
 
+#: OpenCV's own pixel cap, which it reads once, when cv2 loads: graspaudit/__init__.py sets it
+#: from the limits in force then (GRASPAUDIT_LIMITS, not --limit), before any module imports cv2.
+#: The header check below is the real guard; this one backs it for a header that lies.
 OPENCV_CAP_ENV = "OPENCV_IO_MAX_IMAGE_PIXELS"
-
-
-def _limit_at_start() -> int:
-    try:
-        return current_limits().image_pixels
-    except BadInputError:  # a malformed GRASPAUDIT_LIMITS is reported by the command, not at import
-        return Limits().image_pixels
-
-
-# OpenCV reads its own pixel cap once, when cv2 loads: set it from the limit in force then. The
-# header check below is the real guard; this one backs it for a header that lies.
-os.environ.setdefault(OPENCV_CAP_ENV, str(_limit_at_start()))
-
-import cv2  # noqa: E402 - after the cap above
-import numpy as np  # noqa: E402
-
-from graspaudit.image_headers import HEAD_BYTES, SUPPORTED, check_image_header, check_npy_header  # noqa: E402
 
 if TYPE_CHECKING:
     from graspaudit.contract import InputContract

@@ -192,6 +192,26 @@ def test_a_damaged_image_is_one_stderr_line_at_the_file_descriptor(tmp_path, dam
     assert result.stdout == ""
 
 
+def test_opencvs_own_pixel_cap_is_set_before_any_module_loads_cv2(tmp_path):
+    """OpenCV reads OPENCV_IO_MAX_IMAGE_PIXELS once, when cv2 loads (graspaudit.grasp imports cv2
+    before graspaudit.imaging does): the cap from GRASPAUDIT_LIMITS holds behind the header check,
+    which --limit raised alone, and the message says how to raise both."""
+    import os
+    import subprocess
+
+    cv2.imwrite(str(tmp_path / "rgb.png"), np.full((48, 64, 3), 128, np.uint8))
+    cv2.imwrite(str(tmp_path / "depth.tiff"), np.full((48, 64), 0.5, np.float32))
+    env = {k: v for k, v in os.environ.items() if k != "OPENCV_IO_MAX_IMAGE_PIXELS"}
+    env.update(GRASPAUDIT_LOAD_PLUGINS="", GRASPAUDIT_LIMITS="image_pixels=1000")
+    result = subprocess.run([sys.executable, "-m", "graspaudit", "--limit", "image_pixels=100000", "predict",
+                             "--rgb", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.tiff")],
+                            capture_output=True, text=True, env=env, timeout=120)
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.returncode == 3, result.stderr
+    assert len(lines) == 1 and "3,072 pixels, more than OpenCV's own cap OPENCV_IO_MAX_IMAGE_PIXELS=1000" in lines[0]
+    assert "GRASPAUDIT_LIMITS=image_pixels=VALUE" in lines[0]
+
+
 def test_the_held_stderr_is_restored_and_quoted(tmp_path):
     import contextlib
     import os
