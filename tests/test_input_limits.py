@@ -442,3 +442,22 @@ def test_two_concurrent_writers_never_corrupt_the_entry(demo_model, tmp_path, mo
     final = aqp.load_patch(path, require_hash=True)
     assert np.array_equal(final.patch, patches[final.settings["value"]].patch)
     assert [p.name for p in path.parent.iterdir()] == [path.name]
+
+
+def test_every_limit_is_documented_with_its_default():
+    """docs/model-files.md's table of limits names each field of Limits once, with its default."""
+    import re
+    from dataclasses import fields
+
+    from graspaudit.limits import Limits
+
+    text = (Path(__file__).resolve().parent.parent / "docs" / "model-files.md").read_text()
+    section = text.split("\n## Limits\n", 1)[1].split("\n## ", 1)[0]
+    rows = re.findall(r"^\| `(\w+)` \| ([^|]+) \|", section, flags=re.M)
+    scale = {"KiB": 1 << 10, "MiB": 1 << 20, "GiB": 1 << 30}
+    documented = {}
+    for name, default in rows:
+        number, _, unit = default.strip().partition(" ")
+        documented[name] = int(number.replace(",", "")) * scale.get(unit, 1)
+    assert len(rows) == len(documented)
+    assert documented == {f.name: f.default for f in fields(Limits)}
