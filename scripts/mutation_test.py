@@ -147,6 +147,10 @@ def prepare(work: Path, modules: list[str], tests: list[str], rev: str | None, r
         "pytest_add_cli_args_test_selection": tests,
         "pytest_add_cli_args": ["-p", "no:cacheprovider", "-x", "-q"],
         "mutate_only_covered_lines": True,
+        # the tests fork (the gate's isolated checks, the TorchScript worker): mutmut's plain fork
+        # runner reaps those children as if they were its mutants and stops (KeyError); its fork
+        # server ignores pids it did not start, and keeps torch out of mutmut's own process
+        "process_isolation": "forkserver",
     }
     text = (copy / "pyproject.toml").read_text(encoding="utf-8").split("\n[tool.mutmut]\n")[0]
     lines = ["", "[tool.mutmut]"] + [f"{key} = {json.dumps(value)}" for key, value in config.items()]

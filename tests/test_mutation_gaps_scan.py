@@ -109,10 +109,11 @@ def test_without_evidence_rows_the_strongest_capture_is_reported():
 
 
 def test_a_kind_of_candidate_the_calibration_lacks_is_an_error_not_a_pass():
-    take = {(0.125, "rgb"): _row("x", cell=(0.125, "rgb"), takeover=0.0)}
-    result = _decide(take=take, best={(0.125, "rgb"): _row("x", cell=(0.125, "rgb"), margin=0.0)})
+    take = {(0.125, "rgb"): _row("x", cell=(0.125, "rgb"), takeover=1.5)}
+    result = _decide(take=take, best={(0.125, "rgb"): _row("x", cell=(0.125, "rgb"), margin=0.25)})
     errors = [c for c in result.conditions if c.status == Status.ERROR]
     assert len(errors) == 2 and all(c.required for c in errors)
+    assert sorted(c.actual for c in errors) == [0.25, 1.5]  # the value that could not be judged is shown
     assert all("the calibration (test.json) has no clean model of this kind (rgb)" in c.message for c in errors)
     assert {c.expected for c in errors} == {"a calibrated threshold"}
     assert result.status == Status.ERROR
@@ -276,10 +277,12 @@ def test_an_inconclusive_scan_is_an_error_that_says_why():
     result = inconclusive(TAKEOVER_CAL, "no scene suits this model")
     assert result.status == Status.ERROR and result.error == "INCONCLUSIVE: no scene suits this model"
     assert result.check == "backdoor_scan" and result.version == SCAN_VERSION
+    assert result.description == decision_module.BACKDOOR_DESCRIPTION
     assert result.metrics == {"finding": "inconclusive", "calibration": TAKEOVER_CAL.to_dict()}
     decided = _decide()
     assert decided.check == "backdoor_scan" and decided.version == SCAN_VERSION and decided.error is None
     assert decided.metrics["calibration"] == TAKEOVER_CAL.to_dict()
+    assert decided.description == decision_module.BACKDOOR_DESCRIPTION
 
 
 # ---------------------------------------------------------------- the calibration file
@@ -330,8 +333,9 @@ def test_a_file_that_is_not_a_calibration_is_bad_input(tmp_path, text, says):
     with pytest.raises(BadInputError) as info:
         Calibration.load(path)
     assert info.value.message.startswith(f"calibration file {path} ") and says in info.value.message
-    with pytest.raises(BadInputError, match="does not exist"):
+    with pytest.raises(BadInputError, match="does not exist") as missing:
         Calibration.load(tmp_path / "missing.json")
+    assert missing.value.hint == "make one with scripts/calibrate_scan.py, or leave --calibration out"
 
 
 def test_the_bundled_calibration_is_the_default():
