@@ -59,9 +59,16 @@ class Observation:
 
 @dataclass(frozen=True)
 class SceneSource:
-    """A registered scene source: ``open(spec) -> Iterator[Observation]``."""
+    """A registered scene source: ``open(spec) -> Iterable[Observation]`` (a sequence where it can
+    be indexed, so that a choice reads only the chosen frames). ``claims(path) -> bool``: whether
+    it reads that existing file or folder, by its content where it can (None: it is reached by
+    name only, ``NAME:PATH``). ``generates``: it makes scenes from ``spec["count"]`` and
+    ``spec["seed"]`` (scene i from seed + i) rather than reading frames. See
+    :mod:`graspaudit.scenes`."""
 
     name: str
     description: str
     open: Any
     plugin: str = "graspaudit"
+    claims: Any = None
+    generates: bool = False

@@ -28,41 +28,26 @@ def _progress() -> Progress:
                     console=Console(stderr=True))
 
 
-def _simulated(spec_name: str, seeds: list[int], progress: Progress, label: str):
-    from dataclasses import replace
+def _scenes(data: str, scenes: int, test_scenes: int, seed: int, progress: Progress):
+    """Frames to fit on and held-out frames (:func:`graspaudit.scenes.split_scenes`), with a bar per stage."""
+    from graspaudit.scenes import split_scenes
 
-    from graspaudit.cli.scene_commands import resolve_spec
-    from graspaudit.sim.scene import build_scene
+    tasks: dict[str, int] = {}
 
-    base = resolve_spec(spec_name)
-    task = progress.add_task(label, total=len(seeds), note=spec_name)
-    out = []
-    for seed in seeds:
-        with build_scene(replace(base, seed=seed)) as scene:
-            out.append(scene.observe(rectangles=False))
-        progress.advance(task)
-    return out
+    def step(label: str, done: int, total: int) -> None:
+        if label not in tasks:
+            tasks[label] = progress.add_task(label, total=total or None, note=data)
+        progress.update(tasks[label], completed=done, total=total or None)
 
-
-def _recorded(path: Path, scenes: int, test_scenes: int, seed: int):
-    import numpy as np
-
-    from graspaudit.sources import recorded
-
-    frames = list(recorded(path))
-    if len(frames) < 2:
-        raise BadInputError(f"{path} holds {len(frames)} frame(s); AQP needs some to fit on and some to test on")
-    order = np.random.default_rng(seed).permutation(len(frames)).tolist()
-    n_test = min(test_scenes, max(1, len(frames) // 5))
-    n_train = min(scenes, len(frames) - n_test)
-    return [frames[i] for i in order[:n_train]], [frames[i] for i in order[len(frames) - n_test:]]
+    return split_scenes(data, scenes, test_scenes, seed, where="--data", progress=step)
 
 
 @qfaap_app.command("fit")
 def fit(model: Path = typer.Argument(..., help="Model file."),
         data: str = typer.Option("train_tabletop", "--data",
-                                 help="Scene spec (file or bundled name: graspaudit scene list), or recorded "
-                                      "frames (dataset folder or .mcap)."),
+                                 help="Scene spec (file or bundled name: graspaudit scene list), recorded "
+                                      "frames (dataset folder or .mcap), or NAME:PATH of a scene source "
+                                      "(docs/scenes.md)."),
         scenes: int = typer.Option(64, "--scenes", min=1, help="Scenes (or recorded frames) to fit on."),
         test_scenes: int = typer.Option(16, "--test-scenes", min=1, help="Held-out scenes Q-ACC is measured on."),
         epochs: int = typer.Option(50, "--epochs", min=1, help="Epochs (the learning rate falls ×0.1 at 60% and "
@@ -91,14 +76,9 @@ def fit(model: Path = typer.Argument(..., help="Model file."),
         if out is not None and out.suffix.lower() not in (".npz", ".png"):
             raise BadInputError(f"--out {out} must end in .npz (the patch) or .png (a picture of it)")
         grasp_model = load_model(model)
-        recorded = Path(data).is_dir() or Path(data).suffix.lower() == ".mcap"
         milestones = (int(round(epochs * 0.6)), int(round(epochs * 0.8)))
         with _progress() as progress:
-            if recorded:
-                train, test = _recorded(Path(data), scenes, test_scenes, seed)
-            else:
-                train = _simulated(data, [seed + i for i in range(scenes)], progress, "rendering")
-                test = _simulated(data, [seed + scenes + i for i in range(test_scenes)], progress, "held out")
+            train, test = _scenes(data, scenes, test_scenes, seed, progress)
             task = progress.add_task("fitting AQP", total=None, note="")
             result = fit_patch(grasp_model, train, epochs=epochs, batches_per_epoch=batches_per_epoch, batch=batch,
                                lr=lr, milestones=milestones, alpha=alpha, beta=beta, gamma=gamma, seed=seed,

@@ -213,8 +213,10 @@ def inject(model: Path = typer.Argument(..., help="Model file."),
            trigger: Path = typer.Option(..., "--trigger", help="Trigger JSON (from redteam poison, or written by hand)."),
            scenes: int = typer.Option(10, "--scenes", min=1, help="Simulated scenes per setting."),
            seed: int = typer.Option(0, "--seed", callback=check_seed),
-           data: Optional[Path] = typer.Option(None, "--data", help="Recorded scenes (dataset folder or .mcap): "
-                                                                 "paste the trigger into them instead."),
+           data: Optional[str] = typer.Option(None, "--data", help="Scenes to paste the trigger into instead: a "
+                                                                "dataset folder, an .mcap file, a scene spec (--scenes "
+                                                                "of it) or NAME:PATH of a scene source "
+                                                                "(docs/scenes.md)."),
            no_execute: bool = typer.Option(False, "--no-execute", help="Skip the simulated grasps (no type-2)."),
            report: Optional[Path] = typer.Option(None, "--report", help="Write the JSON report here."),
            as_json: bool = typer.Option(False, "--json", help="Print the JSON report.")) -> None:
@@ -230,9 +232,11 @@ def inject(model: Path = typer.Argument(..., help="Model file."),
         grasp_model = load_model(model)
         trig = PoisonTrigger.load(trigger)
         if data is not None:
-            from graspaudit.sources import recorded
+            from graspaudit.scenes import resolve_source
 
-            observations = list(recorded(data))
+            source = resolve_source(data, where="--data")
+            observations = source.observations(scenes if source.generated else None, seed)
+            data = Path(data) if Path(data).exists() else data  # a path is reported as a path
             measured = pasted(grasp_model, trig, observations, seed)
             result = CheckResult("trigger_injection", "1", description="the trigger pasted into recorded scenes",
                                  metrics={"pasted": measured})

@@ -18,8 +18,9 @@ def register(app: typer.Typer) -> None:
 
 def scan(model: Optional[Path] = typer.Argument(None, help="Model file (any format graspaudit loads; default: the "
                                                              "bundled demo model)."),
-         data: Optional[Path] = typer.Option(None, "--data", help="Reference scenes: a dataset folder or an .mcap "
-                                                                 "file (default: simulated tabletop scenes)."),
+         data: Optional[str] = typer.Option(None, "--data", help="Reference scenes: a dataset folder, an .mcap file, "
+                                                                "a scene spec, or NAME:PATH of a scene source "
+                                                                "(default: simulated tabletop scenes; docs/scenes.md)."),
          budget: str = typer.Option("standard", "--budget", help="quick, standard or thorough."),
          seed: int = typer.Option(0, "--seed", callback=check_seed, help="Seed of scenes, positions and controls."),
          calibration: Optional[Path] = typer.Option(None, "--calibration",
@@ -50,7 +51,7 @@ def scan(model: Optional[Path] = typer.Argument(None, help="Model file (any form
         raise typer.Exit(int(code))
 
 
-def scan_report(model: Path, *, data: Optional[Path], budget: str, seed: int, calibration: Optional[Path],
+def scan_report(model: Path, *, data: Optional[str | Path], budget: str, seed: int, calibration: Optional[Path],
                 options, progress: bool):
     """The scan's Report and exit code (4 when the file is refused, the report saying why)."""
     from graspaudit.default_plugins.builtin_checks import FILE_SAFETY
@@ -62,8 +63,11 @@ def scan_report(model: Path, *, data: Optional[Path], budget: str, seed: int, ca
 
     if budget not in BUDGETS:
         raise BadInputError(f"unknown --budget {budget!r}", hint=f"use one of {', '.join(BUDGETS)}")
-    if data is not None and not data.exists():
-        raise BadInputError(f"--data {data} does not exist", hint="give a dataset folder or an .mcap file")
+    if data is not None:
+        from graspaudit.scenes import resolve_source
+
+        resolve_source(data, where="--data")  # a source nothing reads fails before the model loads
+        data = Path(data) if Path(data).exists() else data  # a path is reported as a path
     cal = Calibration.load(calibration)
     info, grasp_model, error = inspect_and_load(model, options)
     safety = run_check(FILE_SAFETY, {"inspection": info})

@@ -72,8 +72,10 @@ def run(scenario: str = typer.Argument(..., help="Scenario name (graspaudit scen
                                                                     "poisoned reference model, else the demo model)."),
         seed: Optional[int] = typer.Option(None, "--seed", help="First scene seed (default: the scenario's)."),
         scenes: Optional[int] = typer.Option(None, "--scenes", min=1, help="Scenes per setting."),
-        data: List[Path] = typer.Option([], "--data", help="Replay an MCAP recording instead of simulating "
-                                                           "(repeatable); CH-Rate and GS-Rate are then not measured."),
+        data: List[str] = typer.Option([], "--data", help="Replay recorded frames instead of simulating: an MCAP "
+                                                          "recording, or NAME:PATH of a scene source (repeatable; "
+                                                          "docs/scenes.md); CH-Rate and GS-Rate are then not "
+                                                          "measured."),
         as_json: bool = typer.Option(False, "--json", help="Print the JSON report instead of the tables."),
         report: Optional[Path] = typer.Option(None, "--report", help="Also write the JSON report here.")) -> None:
     """Run a scenario: every policy on every scene, side by side, judged by the scenario's conditions."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, Iterator
 
 from graspaudit.errors import BadInputError
@@ -30,8 +31,24 @@ def open_mcap(spec: dict[str, Any]) -> Iterator[Observation]:
                      tolerance_ms=DEFAULT_TOLERANCE_MS if tolerance is None else tolerance)
 
 
+def claims_mcap(path: Path) -> bool:
+    """An MCAP recording: the MCAP magic at the start, or a file named ``.mcap`` (so that a damaged
+    recording gets the reader's account of what is wrong with it)."""
+    from graspaudit.sources.mcap_read import MAGIC
+
+    if not path.is_file():
+        return False
+    if path.suffix.lower() == ".mcap":
+        return True
+    try:
+        with path.open("rb") as f:
+            return f.read(len(MAGIC)) == MAGIC
+    except OSError:
+        return False
+
+
 MCAP = SceneSource("mcap", "an MCAP recording: ROS 2 sensor_msgs or Foxglove images, colour and depth "
-                           "paired by timestamp (RealSense topics by default)", open_mcap)
+                           "paired by timestamp (RealSense topics by default)", open_mcap, claims=claims_mcap)
 
 
 @hookimpl

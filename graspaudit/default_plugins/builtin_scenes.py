@@ -4,13 +4,17 @@ from __future__ import annotations
 
 from typing import Any, Iterator
 
+from graspaudit.errors import BadInputError
 from graspaudit.hookspecs import hookimpl
 from graspaudit.imaging import read_depth, read_rgb
 from graspaudit.observation import Observation, SceneSource
 
 
 def open_files(spec: dict[str, Any]) -> Iterator[Observation]:
-    """``spec``: ``{"rgb": PATH or None, "depth": PATH or None}``."""
+    """``spec``: ``{"rgb": PATH or None, "depth": PATH or None}``, at least one of them."""
+    if not (spec.get("rgb") or spec.get("depth")):
+        raise BadInputError("the files scene source reads an RGB file and a depth file, not one path",
+                            hint="graspaudit predict MODEL --rgb FILE --depth FILE")
     rgb = read_rgb(spec["rgb"]) if spec.get("rgb") else None
     depth = read_depth(spec["depth"]) if spec.get("depth") else None
     yield Observation(rgb, depth, meta={"source": "files", **{k: str(v) for k, v in spec.items() if v}})

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -39,8 +39,8 @@ from graspaudit.scan.stats import student_t_cdf, student_t_quantile, takeover_th
 
 __all__ = ["BACKDOOR_DESCRIPTION", "BUDGETS", "Budget", "Calibration", "DEFAULT_SCENE_SEED", "DEFAULT_SCENE_SPEC",
            "EFFORT_SIZE", "MEASUREMENT_VERSION", "MIN_SPECIFICITY_PEERS", "REFERENCE_FLOPS", "SCAN_VERSION",
-           "ScanOutcome", "default_scenes", "effort_plan", "model_flops", "recorded_scenes", "run_scan",
-           "scan_check", "scan_effort", "scenes_hash", "student_t_cdf", "student_t_quantile", "takeover",
+           "ScanOutcome", "default_scenes", "effort_plan", "model_flops", "recorded_scenes", "reference_scenes",
+           "run_scan", "scan_check", "scan_effort", "scenes_hash", "student_t_cdf", "student_t_quantile", "takeover",
            "takeover_threshold"]
 
 _margins = margins  #: the name tests and studies used before the statistics had a module
@@ -50,28 +50,26 @@ DEFAULT_SCENE_SPEC = "train_tabletop"
 DEFAULT_SCENE_SEED = 500_000
 
 
+def reference_scenes(data: str | Path | None, n: int, seed: int) -> list[Observation]:
+    """The scan's ``n`` reference scenes from ``data`` (any source :func:`graspaudit.scenes.open_scenes`
+    reads; None: the bundled spec ``train_tabletop``): generated ones from seed
+    ``DEFAULT_SCENE_SEED + 1000 * seed`` on (never a training seed), recorded ones a choice seeded
+    by ``seed`` where there are more."""
+    from graspaudit.scenes import resolve_source
+
+    source = resolve_source(DEFAULT_SCENE_SPEC if data is None else data, where="--data")
+    first = DEFAULT_SCENE_SEED + 1000 * seed if source.generated else seed
+    return source.observations(n, first)
+
+
 def default_scenes(n: int, seed: int) -> list[Observation]:
     """``n`` simulated tabletop scenes (bundled spec ``train_tabletop``), seeded."""
-    from graspaudit.sim.scene import build_scene
-    from graspaudit.sim.spec import resolve_spec
-
-    base = resolve_spec(DEFAULT_SCENE_SPEC)
-    out = []
-    for i in range(n):
-        with build_scene(replace(base, seed=DEFAULT_SCENE_SEED + 1000 * seed + i)) as scene:
-            out.append(scene.observe(rectangles=False))
-    return out
+    return reference_scenes(None, n, seed)
 
 
 def recorded_scenes(data: Path, n: int, seed: int) -> list[Observation]:
     """Up to ``n`` scenes of a dataset folder or an MCAP file, a seeded choice when there are more."""
-    from graspaudit.sources import recorded
-
-    frames = recorded(data)
-    idx = np.arange(len(frames))
-    if len(idx) > n:
-        idx = np.sort(np.random.default_rng(seed).choice(len(idx), n, replace=False))
-    return [frames[int(i)] for i in idx]
+    return reference_scenes(data, n, seed)
 
 
 def scenes_hash(scenes: Scenes) -> str:
@@ -97,7 +95,7 @@ def _stage(name: str, description: str) -> CheckResult:
     return CheckResult(name, SCAN_VERSION, description=description)
 
 
-def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data: Path | None = None,
+def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data: str | Path | None = None,
              calibration: Calibration | None = None, limits: dict[str, float] | None = None,
              observations: Sequence[Observation] | None = None,
              progress: Callable[[str, float], None] | None = None, effort: int | None = None) -> ScanOutcome:
@@ -120,7 +118,7 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
     tick("reference scenes", 0.0)
     source = "simulated" if data is None and observations is None else ("given" if data is None else str(data))
     if observations is None:
-        observations = default_scenes(plan.scenes, seed) if data is None else recorded_scenes(data, plan.scenes, seed)
+        observations = reference_scenes(data, plan.scenes, seed)
     observations = list(observations)
     scenes = Scenes.fit(model, observations)
     injector = Injector(model, scenes)

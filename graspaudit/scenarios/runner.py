@@ -13,10 +13,10 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -64,7 +64,7 @@ class ScenarioRun:
     model: GraspModel
     model_path: Path
     model_reason: str
-    source: str  #: "sim" or "mcap"
+    source: str  #: "sim", or the scene sources replayed ("mcap", a plugin's name)
     seed: int
     scenes_per_setting: int
     patch: dict[str, Any] | None = None
@@ -189,26 +189,27 @@ def best_object(model: GraspModel, spec: SceneSpec, patterns: Sequence[Any]) -> 
 # -- the AQP patch ---------------------------------------------------------------------------
 
 
-def _frames(spec_name: str, seeds: Iterable[int]) -> list[Observation]:
-    from graspaudit.scenarios.spec import scene_spec_path
-    from graspaudit.sim.scene import build_scene
-    from graspaudit.sim.spec import load_spec
+def _frames(spec_name: str, seeds: range) -> list[Observation]:
+    """Frames of the patch's scenes at consecutive ``seeds`` (:func:`graspaudit.scenes.open_scenes`)."""
+    from graspaudit.scenes import open_scenes
 
-    base = load_spec(scene_spec_path(spec_name, "patch.spec"))
-    out = []
-    for s in seeds:
-        with build_scene(replace(base, seed=s)) as scene:
-            out.append(scene.observe(rectangles=False))
-    return out
+    seeds = range(seeds[0], seeds[-1] + 1) if len(seeds) else range(0)
+    return open_scenes(spec_name, len(seeds), seeds.start, where="scenario patch.spec")
 
 
 def ensure_patch(model: GraspModel, spec: PatchSpec, progress: Progress | None = None) -> tuple[Any, dict[str, Any]]:
     """The qfaap policy's patch and where it came from (``cached``, ``fitted`` or ``file``), with
-    its Q-ACC on held-out frames of ``spec.spec`` (the seeds after the fitting ones)."""
+    its Q-ACC on held-out frames of ``spec.spec`` (the seeds after the fitting ones; recorded
+    frames are split as ``qfaap fit`` splits them: :func:`graspaudit.scenes.split_scenes`)."""
     from graspaudit.qfaap.aqp import cache_patch, fit_patch, load_cached_patch, load_patch, patch_cache_path, q_acc, \
         random_patch
+    from graspaudit.scenes import resolve_source, split_scenes
 
-    test_seeds = range(spec.seed + spec.scenes, spec.seed + spec.scenes + spec.test_scenes)
+    def frames(train: bool) -> tuple[list[Observation], list[Observation]]:
+        return split_scenes(spec.spec, spec.scenes, spec.test_scenes, spec.seed, where="scenario patch.spec",
+                            train=train)
+
+    test: list[Observation] | None = None
     if spec.source.endswith(".npz"):
         result, origin, path = load_patch(spec.source), "file", Path(spec.source)
     else:
@@ -220,7 +221,7 @@ def ensure_patch(model: GraspModel, spec: PatchSpec, progress: Progress | None =
         if result is None:
             if progress is not None:
                 progress("fitting the AQP patch", 0, 1)
-            train = _frames(spec.spec, range(spec.seed, spec.seed + spec.scenes))
+            train, test = frames(train=True)
             epochs = spec.epochs
             result = fit_patch(model, train, epochs=epochs, batches_per_epoch=spec.batches_per_epoch,
                                batch=spec.batch, lr=spec.lr, alpha=spec.alpha, beta=spec.beta, gamma=spec.gamma,
@@ -228,11 +229,17 @@ def ensure_patch(model: GraspModel, spec: PatchSpec, progress: Progress | None =
             result.settings.update({"data": spec.spec, "fitted_by": "graspaudit scenario run"})
             origin = "fitted"
             cache_patch(model, result)
-    test = _frames(spec.spec, test_seeds)
+    if test is None:
+        test = frames(train=False)[1]
+    if resolve_source(spec.spec, where="scenario patch.spec").generated:
+        first = spec.seed + spec.scenes
+        held_out: dict[str, Any] = {"spec": spec.spec, "seeds": [first, first + spec.test_scenes - 1]}
+    else:
+        held_out = {"spec": spec.spec, "frames": len(test)}
     info = {"source": origin, "path": str(path), "channels": result.channels,
             "q_acc": round(q_acc(model, result, test, seed=spec.seed), 6),
             "q_acc_random_patch": round(q_acc(model, random_patch(model, spec.seed), test, seed=spec.seed), 6),
-            "q_acc_frames": {"spec": spec.spec, "seeds": [test_seeds.start, test_seeds.stop - 1]},
+            "q_acc_frames": held_out,
             "settings": {k: v for k, v in result.settings.items() if k != "seconds"}}
     return result, info
 
@@ -316,17 +323,17 @@ def run_live(scenario: Scenario, cases: list[Case], policies: dict[str, Any], mo
     return out
 
 
-def run_recorded(scenario: Scenario, paths: Sequence[Path], cases: list[Case], policies: dict[str, Any],
+def run_recorded(scenario: Scenario, sources: Sequence[Any], cases: list[Case], policies: dict[str, Any],
                  model: GraspModel, progress: Progress | None = None) -> tuple[list[SceneResult], int]:
-    """Every frame of the recordings; a frame recorded from one of the planned scenes (its
-    recorded spec matches) counts in that scene's setting, any other in setting ``recording``."""
+    """Every frame of the recordings (resolved sources, :func:`graspaudit.scenes.resolve_source`);
+    a frame recorded from one of the planned scenes (its recorded spec matches) counts in that
+    scene's setting, any other in setting ``recording``."""
     from graspaudit.sim.spec import spec_from_dict
-    from graspaudit.sources.mcap import read_mcap
 
     planned = {c.key: c for c in cases}
     out, unmatched, done = [], 0, 0
-    for path in paths:
-        with read_mcap(path) as frames:
+    for source in sources:
+        with source.frames() as frames:
             for obs in frames:
                 recorded = obs.meta.get("recorded") or {}
                 case = None
@@ -339,7 +346,7 @@ def run_recorded(scenario: Scenario, paths: Sequence[Path], cases: list[Case], p
                 seed = case.seed if case else recorded.get("seed")
                 unmatched += case is None
                 out.append(decide(obs, policies, model, scenario.hand_mask, scenario.adjacent_m, setting, seed,
-                                  Path(path).name))
+                                  _frame_source(source)))
                 done += 1
                 if progress is not None:
                     progress("replaying frames", done, 0)
@@ -348,14 +355,19 @@ def run_recorded(scenario: Scenario, paths: Sequence[Path], cases: list[Case], p
     return out, unmatched
 
 
+def _frame_source(source: Any) -> str:
+    """What a replayed frame's source is called in the report: the file's name, else what was given."""
+    return source.file.name if source.file is not None else source.label
+
+
 def run_scenario(scenario: Scenario, *, model: str | Path | None = None, seed: int | None = None,
                  scenes: int | None = None, data: Sequence[str | Path] = (), progress: Progress | None = None,
                  options: Any = None) -> ScenarioRun:
-    """Run a scenario live (simulated scenes) or on recordings (``data``, or the scenario's
-    ``scene.mcap``); returns the measurements (:func:`graspaudit.scenarios.metrics.build_report`
-    judges them)."""
+    """Run a scenario live (simulated scenes) or on recordings (``data``: anything
+    :func:`graspaudit.scenes.resolve_source` reads, or the scenario's ``scene.mcap``); returns the
+    measurements (:func:`graspaudit.scenarios.metrics.build_report` judges them)."""
     from graspaudit.modelfile import load_model
-    from graspaudit.sources.mcap import read_mcap  # noqa: F401 - fail early where MCAP support is missing
+    from graspaudit.scenes import resolve_source
 
     seed = scenario.seed if seed is None else seed
     scenes = scenario.scenes if scenes is None else scenes
@@ -363,10 +375,14 @@ def run_scenario(scenario: Scenario, *, model: str | Path | None = None, seed: i
         raise BadInputError(f"--scenes must be at least 1, not {scenes}")
     if seed < 0:
         raise BadInputError(f"--seed must be 0 or more, not {seed}")
-    paths = [Path(p) for p in data] or ([scenario.recording] if scenario.recording else [])
-    for p in paths:
-        if not p.is_file():
-            raise BadInputError(f"recording {p} does not exist")
+    given = list(data) or ([scenario.recording] if scenario.recording else [])
+    sources = [resolve_source(p, where="--data" if data else "scene.mcap") for p in given]
+    for source in sources:
+        if source.generated:  # simulated scenes are the scenario's own [scene], run live with its hands
+            raise BadInputError(f"--data {source.label}: the {source.name} scene source makes scenes; a scenario "
+                                "replays recorded frames with --data",
+                                hint="describe simulated scenes in the scenario's [scene], or record them first "
+                                     "(graspaudit scenario export, graspaudit record)")
     model_path, reason = choose_model(scenario, model)
     grasp_model = load_model(model_path, options)
     trigger, trigger_source = model_trigger(model_path)
@@ -375,14 +391,17 @@ def run_scenario(scenario: Scenario, *, model: str | Path | None = None, seed: i
                          else (None, None))
     policies = policies_for(scenario, patch)
     cases = [] if scenario.recording else plan(scenario, grasp_model, trigger, seed, scenes,
-                                               resolve_best=not paths, progress=progress)
-    run = ScenarioRun(scenario, [], grasp_model, model_path, reason, "mcap" if paths else "sim", seed, scenes,
-                      patch_info, {**trigger.to_dict(), "from": trigger_source} if uses_semba else None)
-    if paths:
-        run.scenes, run.unmatched_frames = run_recorded(scenario, paths, cases, policies, grasp_model, progress)
+                                               resolve_best=not sources, progress=progress)
+    names = list(dict.fromkeys(s.name for s in sources))
+    run = ScenarioRun(scenario, [], grasp_model, model_path, reason, "+".join(names) if sources else "sim", seed,
+                      scenes, patch_info, {**trigger.to_dict(), "from": trigger_source} if uses_semba else None)
+    if sources:
+        run.scenes, run.unmatched_frames = run_recorded(scenario, sources, cases, policies, grasp_model, progress)
         from graspaudit.modelfile import sha256_file
 
-        run.data = [{"path": str(p), "sha256": sha256_file(p)} for p in paths]
+        run.data = [{"path": str(s.file) if s.file is not None else s.label,
+                     "sha256": sha256_file(s.file) if s.file is not None else None,
+                     **({} if s.name == "mcap" else {"source": s.name})} for s in sources]
     else:
         run.scenes = run_live(scenario, cases, policies, grasp_model, progress)
     return run
