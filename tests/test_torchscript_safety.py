@@ -307,3 +307,30 @@ def test_static_check_passes_the_built_in_architectures_scripted_and_traced(tmp_
                 warnings.simplefilter("ignore")
                 path = export(net, contract, tmp_path / "a.pt", example=example)
             assert check_archive(path).code()
+
+
+def test_a_worker_that_cannot_confine_itself_runs_nothing_and_the_model_is_refused(tmp_path, monkeypatch):
+    """Where the kernel offers Landlock but refuses the ruleset (or a resource limit fails), the
+    worker exits before it runs anything of the model; the load is refused (exit 4), never run
+    unconfined."""
+    import graspaudit.modelfile.sandbox as sandbox
+
+    marker = tmp_path / "unconfined-marker"
+
+    def refused(_memory_bytes):
+        raise OSError(1, "landlock_create_ruleset failed")
+
+    monkeypatch.setattr(sandbox, "confine", refused)  # the forked child inherits the patched module
+    worker = Worker(_writer_handler(marker))
+    try:
+        with pytest.raises(sandbox.WorkerDied, match="could not confine itself") as died:
+            worker.request({"attempt": "open", "cpu_s": 5}, [], 30)
+    finally:
+        worker.close()
+    assert died.value.exit_status == sandbox.EXIT_UNCONFINED and not marker.exists()
+    torch.manual_seed(0)
+    net = GGCNN(input_channels=4).eval()
+    path = export(net, InputContract(modality="rgbd", channel_order="DRGB", input_size=(48, 48)),
+                  tmp_path / "net.pt", name="net")
+    with pytest.raises(UnsafeModelError, match="could not confine itself"):
+        load_model(path)

@@ -27,7 +27,7 @@ from typing import Any, Callable
 
 import torch
 
-from graspaudit.errors import BadInputError
+from graspaudit.errors import BadInputError, UnsafeModelError
 from graspaudit.limits import LimitExceeded, current_limits
 from graspaudit.modelfile.ts_wire import recv_frame, send_frame
 
@@ -45,6 +45,8 @@ _NET_BIND_CONNECT_TCP = 0b11
 _SCOPE_ABSTRACT_UNIX_SOCKET_AND_SIGNAL = 0b11
 
 _warned = False
+#: the worker's exit status when it could not confine itself (it then runs nothing of the model)
+EXIT_UNCONFINED = 77
 
 
 class _RulesetAttr(ctypes.Structure):
@@ -83,8 +85,8 @@ def _landlock_deny_all(readable: tuple[str, ...] = ()) -> int:
                         _SCOPE_ABSTRACT_UNIX_SOCKET_AND_SIGNAL if abi >= 6 else 0)
     size = 24 if abi >= 6 else 16 if abi >= 4 else 8
     fd = libc.syscall(_SYS_CREATE_RULESET, ctypes.byref(attr), ctypes.c_size_t(size), ctypes.c_uint32(0))
-    if fd < 0:
-        return 0
+    if fd < 0:  # the kernel has Landlock but refused this ruleset: never run unconfined silently
+        raise OSError(ctypes.get_errno(), "landlock_create_ruleset failed")
     try:
         for path in readable:
             try:
@@ -150,17 +152,20 @@ def set_cpu_budget(seconds: float) -> None:
 class WorkerDied(Exception):
     """The worker ended (or was ended) before it answered; ``cause`` says why."""
 
-    def __init__(self, cause: str, signal_number: int | None = None):
+    def __init__(self, cause: str, signal_number: int | None = None, exit_status: int | None = None):
         super().__init__(cause)
         self.cause = cause
         self.signal_number = signal_number
+        self.exit_status = exit_status
 
 
 class Worker:
     """A confined child process answering requests with ``handler`` (which runs only there).
 
-    ``prepare`` runs in the child before confinement (what it must read from disk, it reads
-    then). A worker belongs to the process that started it: a forked copy of the parent must
+    ``prepare`` runs in the child after confinement, in the thread that serves requests (it
+    may read only where the confinement lets it: Python's and torch's installation). A child
+    that cannot confine itself as the kernel promised exits with :data:`EXIT_UNCONFINED`
+    before it runs anything. A worker belongs to the process that started it: a forked copy of the parent must
     start its own, never share this socket.
     """
 
@@ -216,7 +221,11 @@ class Worker:
         if status is not None and os.WIFSIGNALED(status):
             number = os.WTERMSIG(status)
             return WorkerDied(f"it was stopped by {signal.Signals(number).name}", number)
-        return WorkerDied("it exited" + (f" with status {os.WEXITSTATUS(status)}" if status is not None else ""))
+        code = os.WEXITSTATUS(status) if status is not None and os.WIFEXITED(status) else None
+        if code == EXIT_UNCONFINED:
+            return WorkerDied("it could not confine itself (the kernel refused its Landlock ruleset or "
+                              "resource limits)", exit_status=code)
+        return WorkerDied("it exited" + (f" with status {code}" if code is not None else ""), exit_status=code)
 
     def close(self) -> int | None:
         """Stop the worker (if this process started it) and reap it; its wait status."""
@@ -257,7 +266,10 @@ def _child_main(sock: socket.socket, handler: Handler, prepare: Callable[[], Non
     keep = sock.fileno()
     os.closerange(3, keep)
     os.closerange(keep + 1, _max_fd())
-    confine(memory_bytes)
+    try:
+        confine(memory_bytes)
+    except OSError:
+        os._exit(EXIT_UNCONFINED)
     # This thread holds the parent's OpenMP pool, whose threads did not survive the fork: an
     # OpenMP region started here would wait for them for ever. A new thread gets a pool of its
     # own (and inherits the confinement, which is why it starts only now).
@@ -315,6 +327,9 @@ def died_error(model: str, what: str, died: WorkerDied, cpu_s: float, cpu_limit:
     if died.signal_number == signal.SIGXFSZ:
         return BadInputError(f"model {model} tried to write a file during its {what} and was stopped",
                              hint="graspaudit runs TorchScript in a sandbox without file access")
+    if died.exit_status == EXIT_UNCONFINED:
+        return UnsafeModelError(f"model {model} was not run: its sandboxed worker {died.cause}",
+                                hint="graspaudit does not run untrusted TorchScript outside its sandbox")
     return BadInputError(f"model {model}'s sandboxed worker failed during its {what}: {died.cause}",
                          hint="the archive may be damaged or hostile")
 
