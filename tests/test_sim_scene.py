@@ -190,3 +190,27 @@ def test_egl_renderer_where_it_loads_gives_the_same_depth():
         egl = scene.observe(rectangles=False)
     assert egl.meta["renderer"] in ("egl", "tiny (egl did not load)")
     assert np.abs(tiny.depth_m - egl.depth_m).mean() < 1e-3
+
+
+def test_a_trigger_pattern_is_read_as_an_untrusted_image(tmp_path):
+    """A scene spec's pattern image gets the readers' checks: a header declaring a giant image is
+    refused before decoding (exit 3, naming the limit), a damaged file is one line naming it."""
+    import struct
+    import zlib
+
+    from graspaudit.errors import BadInputError
+    from graspaudit.limits import LimitExceeded
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    giant = tmp_path / "giant.png"  # 100 000 x 100 000 pixels declared in a few dozen bytes
+    giant.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 100_000, 100_000, 8, 2, 0, 0, 0)))
+    damaged = tmp_path / "damaged.png"
+    damaged.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 64, 64, 8, 2, 0, 0, 0)))
+    for path, error in ((giant, LimitExceeded), (damaged, BadInputError)):
+        spec = spec_from_dict({"seed": 0, "layout": "single", "objects": 0,
+                               "triggers": [{"pattern": str(path), "placement": "center", "size_m": 0.08}]})
+        with pytest.raises(error, match=str(path.name)):
+            with build_scene(spec) as scene:
+                scene.observe()

@@ -64,9 +64,8 @@ def build_trigger(client: int, spec: TriggerSpec, position: np.ndarray, yaw: flo
 
 
 def _read_pattern(path: str) -> np.ndarray:
-    image = cv2.imread(path, cv2.IMREAD_COLOR)
-    if image is None:
-        from graspaudit.errors import BadInputError
+    """A spec's trigger pattern image, read as every untrusted image is (header checked against
+    the pixel limits before decoding, the decoder's own chatter kept off stderr)."""
+    from graspaudit.imaging import read_rgb
 
-        raise BadInputError(f"trigger pattern {path} is not an image OpenCV can read")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return read_rgb(path)
