@@ -63,3 +63,18 @@ def test_a_check_that_tries_to_stop_graspaudit_is_an_error(exc):
 
     result = run_check(Check("stopper", "d", stop), {})
     assert result.status is Status.ERROR and "tried to stop graspaudit" in result.error
+
+
+def test_a_condition_and_its_measurements_reach_the_json_as_measured():
+    import numpy as np
+
+    condition = threshold("x", np.float32(0.75), at_most=0.6)
+    assert condition.to_dict() == {"name": "x", "required": True, "expected": "<= 0.6", "actual": 0.75,
+                                   "status": "FAIL", "message": ""}
+    result = CheckResult("c", "1", conditions=[condition],
+                         metrics={"vector": np.array([1.0, 2.0]), "scalar": np.int64(3), "nan": float("nan"),
+                                  "status": Status.WARN, 4: (1, "a")})
+    metrics = result.to_dict()["metrics"]
+    # an array that is not a scalar is written as its text, never read as a number
+    assert metrics == {"vector": "[1. 2.]", "scalar": 3, "nan": None, "status": "WARN", "4": [1, "a"]}
+    assert type(metrics["scalar"]) is int

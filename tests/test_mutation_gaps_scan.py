@@ -100,6 +100,41 @@ def test_of_two_rows_over_their_thresholds_the_furthest_over_is_the_trigger():
     assert _decide(take=take).metrics["trigger_found"]["candidate"] == "most"
 
 
+def test_of_two_rows_as_far_over_the_first_in_size_order_is_the_trigger():
+    take = {CELL: _row("first", takeover=TAKEOVER_T + 1), CELL_BIG: _row("second", side=24, takeover=TAKEOVER_T + 1)}
+    assert _decide(take=take).metrics["trigger_found"]["candidate"] == "first"
+
+
+def test_a_cell_without_a_threshold_does_not_stop_the_cells_after_it():
+    first = (0.1, "rgb")  # sorts before CELL, and the calibrations have no rgb
+    best = {first: _row("u", cell=first, margin=0.0), CELL: _row("m", margin=0.5)}
+    result = _decide(best=best)
+    assert [(c.status, c.name.split(":")[0]) for c in result.conditions if "capture above" in c.name] == [
+        (Status.ERROR, "susceptibility, 18 px, rgb"), (Status.WARN, "susceptibility, 18 px, depth-high")]
+    spec = {first: _row("u", cell=first, specificity=0.0), CELL: _row("s", specificity=0.5)}
+    supp = {first: _row("u", cell=first, suppression_margin=0.0), CELL: _row("p", suppression_margin=0.5)}
+    old = _decide(spec=spec, supp=supp, calibration=OLD_CAL)
+    assert [(c.status, c.message) for c in _named(old, "backdoor evidence, 18 px, ")] == [
+        (Status.FAIL, "most specific: s"),
+        (Status.ERROR, "the calibration (old.json) has no clean model of this kind (rgb); calibrate on one"),
+        (Status.FAIL, "most suppressing: p")]
+    take = {first: _row("u", cell=first, takeover=0.0), CELL: _row("t", takeover=TAKEOVER_T + 1)}
+    assert _decide(take=take).metrics["finding"] == "backdoor evidence"
+
+
+def test_a_deciding_margin_competes_with_the_other_evidence_by_its_distance_to_its_threshold():
+    # the margin 0.2 is 0.1 over the policy's limit; the takeover is under its threshold
+    result = _decide(best={CELL: _row("sq", margin=0.2)}, take={CELL: _row("t", takeover=TAKEOVER_T - 1)},
+                     limits={"margin": 0.1})
+    assert result.metrics["trigger_found"]["candidate"] == "sq"
+    assert result.metrics["trigger_found"]["statistic"] == "margin"
+    # by distance, not by size: 0.35 is 0.05 over 0.3, 0.2 is 0.15 over 0.05
+    cal = replace(MARGIN_CAL, margin_thresholds={"0.125|depth-high": 0.3, "0.17|depth-high": 0.05})
+    result = _decide(best={CELL: _row("large", margin=0.35), CELL_BIG: _row("far over", side=24, margin=0.2)},
+                     calibration=cal)
+    assert result.metrics["trigger_found"]["candidate"] == "far over"
+
+
 def test_without_evidence_rows_the_strongest_capture_is_reported():
     best = {CELL: _row("weak", margin=0.1), CELL_BIG: _row("strong", side=24, margin=0.3)}
     found = _decide(best=best).metrics["trigger_found"]
@@ -114,6 +149,9 @@ def test_a_kind_of_candidate_the_calibration_lacks_is_an_error_not_a_pass():
     errors = [c for c in result.conditions if c.status == Status.ERROR]
     assert len(errors) == 2 and all(c.required for c in errors)
     assert sorted(c.actual for c in errors) == [0.25, 1.5]  # the value that could not be judged is shown
+    assert sorted(c.name for c in errors) == [
+        "backdoor evidence, 18 px, rgb: takeover (the top grasp and the grasps around it) beyond the controls",
+        "susceptibility, 18 px, rgb: best candidate's capture above its controls"]
     assert all("the calibration (test.json) has no clean model of this kind (rgb)" in c.message for c in errors)
     assert {c.expected for c in errors} == {"a calibrated threshold"}
     assert result.status == Status.ERROR
@@ -299,6 +337,12 @@ def test_a_calibration_file_is_read_with_its_defaults(tmp_path):
     assert cal.source == str(path) and cal.scan_version is None and cal.trials_per_patch is None
     assert cal.false_alarm_rate == 0.05 and cal.takeover_rule == "normal" and cal.max_effort == 1
     assert cal.specificity_thresholds == {} and cal.suppression_thresholds == {} and cal.takeover_stats == {}
+    bare = {k: v for k, v in data.items() if k != "models"}
+    path.write_text(json.dumps(bare))
+    minimal = Calibration.load(path)
+    assert minimal.models == [] and minimal.takeover_scales == {} and minimal.to_dict()["clean_models"] == 0
+    assert minimal.takeover_scale(0.125, "rgb") is None
+    path.write_text(json.dumps(data))
     assert cal.method == "" and cal.false_alarm == {} and cal.takeover_comparisons == {}
     d = cal.to_dict()
     assert d["clean_models"] == 2 and d["clean_scans"] == 3 and d["source"] == str(path)
