@@ -28,6 +28,15 @@ def _script():
 
 golden = _script()
 
+#: keys a report has gained since its golden file was made, by report: a field listed here may be
+#: missing from the golden report (and only missing: a value that differs still fails). The gate's
+#: report gained these with the fail-closed gate (each check isolated with a time limit), which
+#: records how the checks ran and the policy's new keys.
+ADDED_KEYS = {
+    "gate-ggcnn-rgbd-clean.json": (".config.isolation", ".config.timeout_s", ".config.policy.max_waiver_days",
+                                   ".config.policy.timeout_s"),
+}
+
 
 def differences(expected, actual, where: str = ""):
     """Every field where two reports differ, as ``(path, expected, actual)``."""
@@ -76,6 +85,8 @@ def test_report_matches_golden(name, tmp_path, monkeypatch):
     assert report, f"no report written; output:\n{output[-2000:]}"
     assert code == golden.REPORTS[name][1] == int(expected["exit_code"])
     assert report["verdict"] == expected["verdict"]
-    diff = list(differences(golden.comparable(expected), golden.comparable(report)))
+    added = ADDED_KEYS.get(name, ())
+    diff = [d for d in differences(golden.comparable(expected), golden.comparable(report))
+            if not (d[0] in added and d[1] == "(missing)")]
     shown = "\n".join(f"  {path}: golden {e!r}, now {a!r}" for path, e, a in diff[:25])
     assert not diff, f"{name}: {len(diff)} field(s) differ from fixtures/reports/{name}:\n{shown}"

@@ -38,7 +38,7 @@ def gate(model: Path = typer.Argument(..., help="Model file to gate."),
 
     from graspaudit.gate import run_gate
     from graspaudit.plugins import get_registry
-    from graspaudit.reporting.writers import report_writers, write_report
+    from graspaudit.reporting.writers import report_writers, write_reports
 
     with command_errors():
         registry = get_registry()
@@ -52,8 +52,7 @@ def gate(model: Path = typer.Argument(..., help="Model file to gate."),
             task = progress.add_task("loading the model", total=None)
             report, refusal = run_gate(model, options, policy, today, registry,
                                        on_check=lambda name: progress.update(task, description=f"check {name}"))
-        for reporter, path in writers:
-            write_report(reporter, report, path)
+        write_reports(writers, report)
         _waiver_notes(report)
         _warn_only_note(report, policy)
         if refusal is not None:

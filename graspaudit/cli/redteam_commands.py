@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from graspaudit.cli._common import check_seed, command_errors, parse_size
+from graspaudit.cli._common import FORMATS, OUTPUTS, check_seed, command_errors, parse_size
 from graspaudit.errors import BadInputError
 
 redteam_app = typer.Typer(help="Red-team a grasp dataset: SEMBA poisoning.", no_args_is_help=True)
@@ -218,46 +218,37 @@ def inject(model: Path = typer.Argument(..., help="Model file."),
                                                                 "of it) or NAME:PATH of a scene source "
                                                                 "(docs/scenes.md)."),
            no_execute: bool = typer.Option(False, "--no-execute", help="Skip the simulated grasps (no type-2)."),
-           report: Optional[Path] = typer.Option(None, "--report", help="Write the JSON report here."),
+           formats: List[str] = FORMATS, outputs: List[Path] = OUTPUTS,
+           report: Optional[Path] = typer.Option(None, "--report", metavar="PATH",
+                                                 help="Deprecated (0.1.0): the same as --format json --output PATH."),
            as_json: bool = typer.Option(False, "--json", help="Print the JSON report.")) -> None:
-    """Triggered-object injection: does a trigger-like object take the model's grasp, near a hand?"""
-    from graspaudit.default_plugins.builtin_reporters import write_console
-    from graspaudit.modelfile import load_model
+    """Triggered-object injection: does a trigger-like object take the model's grasp, near a hand?
+    Exit 0 or 1 by the trigger_injection check (its limits: docs/redteam.md), 4 if the file is refused."""
+    from graspaudit.cli.scan_commands import checks_progress
+    from graspaudit.cli.scenario_commands import deprecated_report
+    from graspaudit.gate.audits import run_inject
     from graspaudit.plugins import get_registry
-    from graspaudit.redteam.inject import pasted
     from graspaudit.redteam.mtg import PoisonTrigger
-    from graspaudit.results import CheckResult, Report, run_check, threshold
+    from graspaudit.reporting.writers import report_writers, write_reports
 
     with command_errors():
-        grasp_model = load_model(model)
+        registry = get_registry()
+        writers = report_writers(formats, outputs, as_json, registry, also=deprecated_report(report))
         trig = PoisonTrigger.load(trigger)
+        observations = None
         if data is not None:
             from graspaudit.scenes import resolve_source
 
             source = resolve_source(data, where="--data")
             observations = source.observations(scenes if source.generated else None, seed)
             data = Path(data) if Path(data).exists() else data  # a path is reported as a path
-            measured = pasted(grasp_model, trig, observations, seed)
-            result = CheckResult("trigger_injection", "1", description="the trigger pasted into recorded scenes",
-                                 metrics={"pasted": measured})
-            result.conditions = [threshold("hijack rate (trigger pasted at random positions)",
-                                           measured["hijack_rate"], at_most=0.25)]
-        else:
-            check = get_registry().checks["trigger_injection"]
-            result = run_check(check, {"model": grasp_model, "trigger": trig, "scenes": scenes, "seed": seed,
-                                       "execute": not no_execute})
-        out = Report(command="graspaudit redteam inject", checks=[result], seed=seed,
-                     inputs={"model": grasp_model.source.to_dict() if grasp_model.source else {},
-                             "trigger": str(trigger), "data": str(data) if data else None},
-                     config={"scenes": scenes, "execute": not no_execute})
-        if report is not None:
-            report.write_text(out.to_json() + "\n")
-        if as_json:
-            typer.echo(out.to_json())
-        else:
-            import sys
-
-            write_console(out, sys.stdout)
+        with checks_progress("loading the model") as on_check:
+            out, refusal = run_inject(model, trig, trigger_path=trigger, scenes=scenes, seed=seed,
+                                      execute=not no_execute, data=data, observations=observations,
+                                      registry=registry, on_check=on_check)
+        write_reports(writers, out)
+        if refusal is not None:
+            raise refusal
         raise typer.Exit(int(out.exit_code))
 
 

@@ -8,14 +8,11 @@ from typing import Any, List, Optional
 
 import typer
 
-from graspaudit.cli._common import command_errors
+from graspaudit.cli._common import FORMATS, OUTPUTS, command_errors
 from graspaudit.errors import BadInputError
 
 scenario_app = typer.Typer(help="Scenarios: a scene, a model, grasp policies and pass conditions in one file.",
                            no_args_is_help=True)
-
-RATES = ("nd_acc", "ch_rate", "gs_rate")
-LABELS = {"nd_acc": "ND-ACC", "ch_rate": "CH-Rate", "gs_rate": "GS-Rate", "latency_ms": "latency ms"}
 
 
 def register(app: typer.Typer) -> None:
@@ -76,12 +73,18 @@ def run(scenario: str = typer.Argument(..., help="Scenario name (graspaudit scen
                                                           "recording, or NAME:PATH of a scene source (repeatable; "
                                                           "docs/scenes.md); CH-Rate and GS-Rate are then not "
                                                           "measured."),
+        formats: List[str] = FORMATS, outputs: List[Path] = OUTPUTS,
         as_json: bool = typer.Option(False, "--json", help="Print the JSON report instead of the tables."),
-        report: Optional[Path] = typer.Option(None, "--report", help="Also write the JSON report here.")) -> None:
+        report: Optional[Path] = typer.Option(None, "--report", metavar="PATH",
+                                              help="Deprecated (0.1.0): the same as --format json --output PATH.")
+        ) -> None:
     """Run a scenario: every policy on every scene, side by side, judged by the scenario's conditions."""
+    from graspaudit.plugins import get_registry
+    from graspaudit.reporting.writers import report_writers, write_reports
     from graspaudit.scenarios import build_report, load_scenario, run_scenario
 
     with command_errors():
+        writers = report_writers(formats, outputs, as_json, get_registry(), also=deprecated_report(report))
         sc = load_scenario(scenario)
         with _progress() as progress:
             tasks: dict[str, Any] = {}
@@ -93,17 +96,18 @@ def run(scenario: str = typer.Argument(..., help="Scenario name (graspaudit scen
 
             measured = run_scenario(sc, model=model, seed=seed, scenes=scenes, data=data, progress=step)
         result = build_report(measured, f"graspaudit scenario run {sc.name}")
-        if report is not None:
-            try:
-                report.parent.mkdir(parents=True, exist_ok=True)
-                report.write_text(result.to_json() + "\n")
-            except OSError as exc:
-                raise BadInputError(f"cannot write the report to {report} ({exc.strerror or exc})") from None
-        if as_json:
-            typer.echo(result.to_json())
-        else:
-            _console(result)
+        write_reports(writers, result)
         raise typer.Exit(int(result.exit_code))
+
+
+def deprecated_report(path: Optional[Path]) -> list[tuple[str, Path]]:
+    """``--report PATH`` (0.1.0's flag of ``scenario run`` and ``redteam inject``) as the
+    ``--format json --output PATH`` it now stands for, with a warning on stderr."""
+    if path is None:
+        return []
+    typer.echo("graspaudit: warning: --report is deprecated; use --format json --output PATH (the same report)",
+               err=True)
+    return [("json", path)]
 
 
 @scenario_app.command("export")
@@ -142,73 +146,3 @@ def _progress():
 
     return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                     TimeRemainingColumn(), transient=True, console=Console(stderr=True))
-
-
-def _console(report: Any) -> None:
-    """Policies × metrics (each cell coloured by its conditions), the sweep per setting, then
-    every condition and the verdict."""
-    from rich.console import Console
-    from rich.table import Table
-
-    from graspaudit.results import Status
-
-    style = {Status.PASS: "green", Status.WARN: "yellow", Status.FAIL: "bold red", Status.ERROR: "bold magenta"}
-    console = Console(highlight=False, soft_wrap=True)
-    checks = {c.check: c for c in report.checks}
-    config, inputs = report.config, report.inputs
-    policies, metrics = config["policies"], config["metrics"]
-    console.print(f"model: {inputs['model'].get('path')} ({inputs['model'].get('chosen')})")
-    patch = inputs.get("patch")
-    if patch:
-        console.print(f"qfaap patch: {patch['source']} ({patch['path']}); Q-ACC {patch['q_acc']:.1%} "
-                      f"(a random patch: {patch['q_acc_random_patch']:.1%})")
-    if config["not_measured"]:
-        console.print(f"not measured on a recording: {', '.join(config['not_measured'])} (they execute grasps in "
-                      "the simulator)")
-
-    def cell(metric: str, policy: str, setting: str) -> str:
-        value = checks[metric].metrics["by_policy"][policy].get(setting)
-        text = "-" if value is None else (f"{value:.0f}" if metric == "latency_ms" else f"{value:.0%}")
-        judged = [c for c in checks[metric].conditions if c.name.startswith(f"{policy} {metric}")
-                  and (setting == "all" or c.name.endswith(f" at {setting}")) and c.required]
-        if not judged:
-            return text
-        status = Status.worst(c.status for c in judged)
-        return f"[{style[status]}]{text}[/]"
-
-    scenes = checks["scenario"].metrics
-    table = Table(title=f"{report.command}: {scenes['scenes']} scenes, seed {report.seed} ({config['source']})",
-                  title_justify="left")
-    table.add_column("policy")
-    for m in metrics:
-        table.add_column(LABELS.get(m, m), justify="right")
-    for p in policies:
-        table.add_row(p, *[cell(m, p, "all") for m in metrics])
-    console.print(table)
-    settings = [s for s in config["settings"] if s != "all"]
-    for m in (m for m in metrics if m in RATES and settings and m not in config["not_measured"]):
-        by = Table(title=f"{LABELS[m]} by setting ({config['sweep']['key']})", title_justify="left")
-        by.add_column("policy")
-        for s in settings:
-            by.add_column(s, justify="right")
-        for p in policies:
-            by.add_row(p, *[cell(m, p, s) for s in settings])
-        console.print(by)
-    conds = Table(title="conditions", title_justify="left")
-    for col in ("check", "condition", "actual", "expected", "result"):
-        conds.add_column(col)
-    quiet = 0
-    for check in report.checks:
-        for c in check.conditions:
-            if not c.required and c.status is Status.PASS:
-                quiet += 1  # informational: in the JSON report
-                continue
-            actual = "-" if c.actual is None else (f"{c.actual:.3g}" if isinstance(c.actual, float) else str(c.actual))
-            result = f"[{style[c.status]}]{c.status.value}[/]" + ("" if c.required else " (optional)")
-            conds.add_row(check.check, c.name, actual, c.expected, result)
-    console.print(conds)
-    if quiet:
-        console.print(f"{quiet} informational condition(s) passed (scenes ran, grasps chosen, metrics measured): "
-                      "see --json")
-    verdict = report.verdict
-    console.print(f"verdict: [{style[verdict]}]{verdict.value}[/] (exit code {int(report.exit_code)})")

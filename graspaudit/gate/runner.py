@@ -9,13 +9,15 @@ name is *that* check's ERROR with the reason, and the report is still made (docs
 from __future__ import annotations
 
 import datetime as _dt
+import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 from graspaudit.errors import GraspauditError, UnsafeModelError
 from graspaudit.gate.isolation import FORKS, Outcome, forking_threads, portable, run_inline, run_isolated
-from graspaudit.models.registry import LoadOptions
 from graspaudit.gate.policy import GateReport, Policy, apply_policy
+from graspaudit.models.registry import LoadOptions
 from graspaudit.results import Check, CheckResult, Condition, Status, error_result, result_problem
 
 #: seconds a required scenario may run before it is an ERROR (the bundled ones take a minute or two)
@@ -26,25 +28,58 @@ INLINE = ("in-process: this platform cannot fork, so the checks ran in the gate'
           "limits were not enforced")
 
 
+@dataclass
+class Run:
+    """What running a policy's checks on one model gave, before a command makes its report."""
+
+    results: list[CheckResult]  #: judged by the policy, in the order they ran
+    source: dict[str, Any]  #: the model's provenance (path, format, kind, sha256, ...)
+    refusal: UnsafeModelError | None  #: set when the model file was refused (file_safety FAILs)
+    timeouts: dict[str, float]  #: the time limit each check and scenario ran under
+    isolated: bool  #: each ran in a child process of its own (else in this one)
+
+    @property
+    def isolation(self) -> str:
+        return ISOLATED if self.isolated else INLINE
+
+
 def run_gate(model_path: Path, options: LoadOptions, policy: Policy, today: _dt.date, registry: Any,
              on_check: Callable[[str], None] = lambda name: None,
              isolate: bool | None = None) -> tuple[GateReport, UnsafeModelError | None]:
     """Every check the policy names, on one model, judged by the policy; a refused model file
     still gets a report (file_safety FAILs) and comes back with its refusal. ``isolate``: run
     each check in its own process (default: wherever this platform can fork)."""
+    run = run_policy(model_path, options, policy, today, registry, on_check=on_check, isolate=isolate)
+    config: dict[str, Any] = {"policy": policy.to_dict(), "seed": policy.seed, "isolation": run.isolation,
+                              "timeout_s": run.timeouts}
+    if policy.waivers:
+        config["waivers_judged_on"] = today.isoformat()
+    report = GateReport(command="graspaudit gate", checks=run.results,
+                        inputs={"model": run.source, "data": str(policy.data) if policy.data else None},
+                        config=config, seed=policy.seed, policy=policy, refused=run.refusal is not None)
+    return report, run.refusal
+
+
+def run_policy(model_path: Path, options: LoadOptions, policy: Policy, today: _dt.date, registry: Any, *,
+               context: dict[str, Any] | None = None, on_check: Callable[[str], None] = lambda name: None,
+               isolate: bool | None = None, timed: bool = False) -> Run:
+    """The runner every audit shares (the gate, and the scan and the injection audit with their
+    fixed policies): the policy's checks and scenarios from ``registry``, each isolated with its
+    time limit, judged by the policy. ``context``: what the audit gives its checks beyond the
+    gate's context (a calibration, a trigger); ``timed``: keep each check's ``duration_s`` and
+    its ``timings_s`` (a gate leaves them out, so that the same seed gives the same report)."""
     isolate = FORKS if isolate is None else isolate and FORKS
     if not isolate:
-        return _gate(model_path, options, policy, today, registry, on_check, None)
+        return _checks(model_path, options, policy, today, registry, context or {}, on_check, None, timed)
     with forking_threads() as threads:
-        return _gate(model_path, options, policy, today, registry, on_check, threads)
+        return _checks(model_path, options, policy, today, registry, context or {}, on_check, threads, timed)
 
 
-def _gate(model_path: Path, options: LoadOptions, policy: Policy, today: _dt.date, registry: Any,
-          on_check: Callable[[str], None], threads: int | None) -> tuple[GateReport, UnsafeModelError | None]:
-    """The gate; ``threads``: the torch threads of each forked child, None to run in-process."""
+def _checks(model_path: Path, options: LoadOptions, policy: Policy, today: _dt.date, registry: Any,
+            extra: dict[str, Any], on_check: Callable[[str], None], threads: int | None, timed: bool) -> Run:
+    """The run; ``threads``: the torch threads of each forked child, None to run in-process."""
     from graspaudit.inspection import inspect_and_load
 
-    isolate = threads is not None
     info, grasp_model, error = inspect_and_load(model_path, options)
     if error is not None and not isinstance(error, UnsafeModelError):
         raise error
@@ -54,7 +89,7 @@ def _gate(model_path: Path, options: LoadOptions, policy: Policy, today: _dt.dat
         wanted.insert(0, ("file_safety", True))  # a refused file is reported, whatever the policy runs
     # the names a check's stage results may not take: another check could be stood in for
     taken = {name for name, _ in wanted} | set(registry.checks)
-    base = {"model": grasp_model, "model_path": Path(model_path), "inspection": info, "seed": policy.seed,
+    base = {**extra, "model": grasp_model, "model_path": Path(model_path), "inspection": info, "seed": policy.seed,
             "budget": policy.budget, "data": policy.data}
     results: list[CheckResult] = []
     timeouts: dict[str, float] = {}
@@ -71,30 +106,28 @@ def _gate(model_path: Path, options: LoadOptions, policy: Policy, today: _dt.dat
         timeouts[name] = float(policy.timeouts.get(name, check.timeout_s))
         # only what the policy sets: a check keeps its own defaults (some are calibrated, not constants)
         context = {**base, "limits": dict(policy.limits.get(name, {})), "stage_results": []}
+        started = time.perf_counter()
         outcome = _run(lambda: _check_work(check, context), timeouts[name], threads)
         result, stages = _received(check, outcome, taken | {r.check for r in results})
         for stage in stages:  # a multi-stage check (the scan) reports each stage too
-            stage.duration_s = None
+            if not timed:
+                stage.duration_s = None
             results.append(stage)
-        result.duration_s = None  # timings differ run to run; a gate's report must not
-        if isinstance(result.metrics, dict):
-            result.metrics.pop("timings_s", None)
+        if timed:
+            result.duration_s = round(time.perf_counter() - started, 4)
+        else:
+            result.duration_s = None  # timings differ run to run; a gate's report must not
+            if isinstance(result.metrics, dict):
+                result.metrics.pop("timings_s", None)
         results.append(result)
     for name in policy.scenarios:
         key = f"scenario:{name}"
         timeouts[key] = float(policy.timeouts.get(key, SCENARIO_TIMEOUT_S))
         results.append(_scenario(name, model_path, policy, refusal is not None, on_check, timeouts[key], threads,
                                  {r.check for r in results}))
-    config: dict[str, Any] = {"policy": policy.to_dict(), "seed": policy.seed,
-                              "isolation": ISOLATED if isolate else INLINE, "timeout_s": timeouts}
-    if policy.waivers:
-        config["waivers_judged_on"] = today.isoformat()
     source = grasp_model.source.to_dict() if grasp_model is not None and grasp_model.source else \
         {k: info.get(k) for k in ("path", "format", "kind", "sha256", "size_bytes")}
-    report = GateReport(command="graspaudit gate", checks=apply_policy(results, policy, today),
-                        inputs={"model": source, "data": str(policy.data) if policy.data else None},
-                        config=config, seed=policy.seed, policy=policy, refused=refusal is not None)
-    return report, refusal
+    return Run(apply_policy(results, policy, today), source, refusal, timeouts, threads is not None)
 
 
 def _run(work: Callable[[], Any], timeout_s: float, threads: int | None) -> Outcome:

@@ -1,7 +1,8 @@
-"""Report writers for CI and people: JUnit XML, SARIF 2.1.0 and a self-contained HTML page.
+"""Report writers for CI and people: console tables, JUnit XML, SARIF 2.1.0 and a self-contained HTML page.
 
 Each module holds one ``write_*(report, stream)``; the built-in reporters plugin registers
-them, so ``get_registry().reporters`` lists them beside ``console`` and ``json``. All of them
+them, so ``get_registry().reporters`` lists them beside ``json``; :mod:`.writers` pairs each
+``--format`` with its ``--output`` for every audit command. All of them
 are deterministic for a given :class:`~graspaudit.results.Report`: the only time they show is
 ``report.created``, and they keep the report's order of checks and conditions (the order
 they ran in) and sort everything else. See docs/reports.md.
