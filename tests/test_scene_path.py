@@ -188,8 +188,14 @@ def test_a_failing_plugin_source_is_a_plugin_error_and_a_wrong_yield_too():
     assert replay.exit_code == ExitCode.PLUGIN_ERROR, replay.output
     lines = [line for line in replay.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "disk on fire" in lines[0] and "Traceback" not in replay.output
-    # the scan opens its scenes inside its isolated check: that check's ERROR, never a pass
-    assert scan.exit_code in (ExitCode.INCOMPLETE, ExitCode.PLUGIN_ERROR) and "disk on fire" in scan.output
+    # the scan opens its scenes inside its isolated check: that check's ERROR in the report, and the
+    # command ends with the plugin's one line, exit 6, as an unisolated read would
+    assert scan.exit_code == ExitCode.PLUGIN_ERROR, scan.output
+    report = json.loads(scan.stdout)
+    decision = next(c for c in report["checks"] if c["check"] == "backdoor_scan")
+    assert decision["status"] == "ERROR" and "disk on fire" in decision["error"]
+    lines = [line for line in scan.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "disk on fire" in lines[0] and lines[0].startswith("graspaudit: error: ")
 
 
 @pytest.mark.parametrize("command", [
@@ -219,7 +225,7 @@ def test_the_scan_reads_a_plugins_scene_source(frames):
     assert scenes["metrics"]["source"] == "memory:hands" and scenes["metrics"]["scenes"] == 5
     assert scenes["metrics"]["scenes_sha256"] == _hash_of(frames) != _hash_of(frames[:4])
     assert report["inputs"]["data"] == "memory:hands" and scenes["status"] == "PASS"
-    assert result.exit_code in (ExitCode.OK, ExitCode.FAILED), result.output
+    assert result.exit_code == ExitCode.OK, result.output  # the demo model is clean
 
 
 def test_a_scenario_replays_a_plugins_scene_source(frames, tmp_path, monkeypatch):
@@ -268,7 +274,7 @@ def test_inject_and_qfaap_fit_read_a_plugins_scene_source(frames, tmp_path, monk
     assert report["inputs"]["data"] == "memory:hands"
     (check,) = report["checks"]
     assert check["metrics"]["pasted"]["scenes"] == 5, check
-    assert inject.exit_code in (ExitCode.OK, ExitCode.FAILED), inject.output
+    assert inject.exit_code == ExitCode.OK, inject.output  # the demo model is clean: no hijack
     assert fit.exit_code == ExitCode.OK, fit.output
     summary = json.loads(fit.stdout)
     assert (summary["train_images"], summary["test_images"]) == (4, 1) and summary["settings"]["data"] == "memory"

@@ -243,12 +243,12 @@ def inject(model: Path = typer.Argument(..., help="Model file."),
             observations = source.observations(scenes if source.generated else None, seed)
             data = Path(data) if Path(data).exists() else data  # a path is reported as a path
         with checks_progress("loading the model") as on_check:
-            out, refusal = run_inject(model, trig, trigger_path=trigger, scenes=scenes, seed=seed,
+            out, error = run_inject(model, trig, trigger_path=trigger, scenes=scenes, seed=seed,
                                       execute=not no_execute, data=data, observations=observations,
                                       registry=registry, on_check=on_check)
         write_reports(writers, out)
-        if refusal is not None:
-            raise refusal
+        if error is not None:  # a refused file, or a check stopped by bad input (the report is written)
+            raise error
         raise typer.Exit(int(out.exit_code))
 
 

@@ -54,12 +54,12 @@ def scan(model: Optional[Path] = typer.Argument(None, help="Model file (any form
         cal = Calibration.load(calibration)
         options = load_options(arch, sidecar, modality, channel_order, input_size, fit, trust_model_code)
         with checks_progress("loading the model") as on_check:
-            report, refusal = run_scan(model if model is not None else bundled(BUNDLED_MODEL), options, seed=seed,
+            report, error = run_scan(model if model is not None else bundled(BUNDLED_MODEL), options, seed=seed,
                                        budget=budget, data=data, calibration=cal, registry=registry,
                                        on_check=on_check)
         write_reports(writers, report)
-        if refusal is not None:
-            raise refusal
+        if error is not None:  # a refused file, or a check stopped by bad input (the report is written)
+            raise error
         raise typer.Exit(int(report.exit_code))
 
 

@@ -3,7 +3,10 @@
 They go through the gate's runner (:func:`graspaudit.gate.runner.run_policy`) and the check
 registry like any gate, so they fail closed the same way: each check runs isolated with its
 time limit, a refused model file is reported (file_safety FAILs) and comes back with its
-refusal, and a check that crashed is that check's ERROR. Only the report's provenance is
+refusal, and a check that crashed is that check's ERROR. A check stopped by the user's own
+input (a recording that is a bomb, an impossible CameraInfo) or by a plugin is that check's
+ERROR in the report too, and comes back as the error the command ends with (exit 3 or 6, one
+line), as it would without isolation. Only the report's provenance is
 theirs: the command, the inputs and the configuration they were run with.
 """
 
@@ -13,7 +16,7 @@ import datetime as _dt
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from graspaudit.errors import UnsafeModelError
+from graspaudit.errors import GraspauditError
 from graspaudit.gate.policy import GateReport, Policy
 from graspaudit.gate.runner import run_policy
 from graspaudit.models.registry import LoadOptions
@@ -33,9 +36,10 @@ def scan_policy(seed: int, budget: str, data: str | Path | None) -> Policy:
 
 def run_scan(model_path: Path, options: LoadOptions, *, seed: int, budget: str, data: str | Path | None,
              calibration: Any, registry: Any, on_check: Callable[[str], None] = lambda name: None,
-             isolate: bool | None = None) -> tuple[GateReport, UnsafeModelError | None]:
+             isolate: bool | None = None) -> tuple[GateReport, GraspauditError | None]:
     """The backdoor scan's report (``calibration``: a :class:`graspaudit.scan.calibration.Calibration`)
-    and the refusal of the model file, if it was refused."""
+    and the error the command ends with, if any: the refusal of the model file, or a check's
+    error about the user's input or a plugin."""
     from graspaudit.scan.budget import BUDGETS
 
     policy = scan_policy(seed, budget, data)
@@ -54,7 +58,7 @@ def run_scan(model_path: Path, options: LoadOptions, *, seed: int, budget: str, 
     report = GateReport(command="graspaudit scan", checks=run.results, seed=seed,
                         inputs={"model": run.source, "data": str(data) if data else "simulated"},
                         config=config, policy=policy, refused=run.refusal is not None)
-    return report, run.refusal
+    return report, run.refusal or run.user_error
 
 
 def inject_policy(seed: int, scenes: int, registry: Any) -> Policy:
@@ -69,7 +73,7 @@ def inject_policy(seed: int, scenes: int, registry: Any) -> Policy:
 def run_inject(model_path: Path, trigger: Any, *, trigger_path: Path, scenes: int, seed: int, execute: bool,
                data: Path | None, observations: Sequence[Any] | None, registry: Any,
                on_check: Callable[[str], None] = lambda name: None,
-               isolate: bool | None = None) -> tuple[GateReport, UnsafeModelError | None]:
+               isolate: bool | None = None) -> tuple[GateReport, GraspauditError | None]:
     """The injection audit's report: ``trigger`` (a PoisonTrigger) in simulated scenes, or pasted
     into ``observations`` (recorded scenes, from ``data``) where they are given."""
     policy = inject_policy(seed, scenes, registry)
@@ -82,4 +86,4 @@ def run_inject(model_path: Path, trigger: Any, *, trigger_path: Path, scenes: in
                         inputs={"model": run.source, "trigger": str(trigger_path), "data": str(data) if data else None},
                         config={"scenes": scenes, "execute": execute}, policy=policy,
                         refused=run.refusal is not None)
-    return report, run.refusal
+    return report, run.refusal or run.user_error

@@ -51,6 +51,23 @@ class Outcome:
     failure: str | None = None
     #: returned, raised, timeout, signal, exit, unsendable
     kind: str = "returned"
+    #: when the work raised graspaudit's own error for the user's input (exit 3) or a plugin
+    #: (exit 6): its exit code, message and hint, so that a command can end with that one line
+    user_error: tuple[int, str, str | None] | None = None
+
+
+#: the exit codes of errors a check may pass on to its command (bad input, a plugin's fault);
+#: any other ends as the check's ERROR alone
+USER_ERROR_CODES = (3, 6)
+
+
+def _user_error(exc: BaseException) -> tuple[int, str, str | None] | None:
+    from graspaudit.errors import GraspauditError
+
+    if not isinstance(exc, GraspauditError) or int(exc.exit_code) not in USER_ERROR_CODES:
+        return None
+    hint = exc.hint if isinstance(exc.hint, str) else None
+    return int(exc.exit_code), str(exc.message)[:2000], hint[:2000] if hint else None
 
 
 def run_inline(work: Callable[[], Any]) -> Outcome:
@@ -59,7 +76,7 @@ def run_inline(work: Callable[[], Any]) -> Outcome:
     try:
         return Outcome(work())
     except BaseException as exc:  # noqa: BLE001 - sys.exit() too: the work's failure, not the gate's end
-        return Outcome(failure=raised_text(exc), kind="raised")
+        return Outcome(failure=raised_text(exc), kind="raised", user_error=_user_error(exc))
 
 
 @contextlib.contextmanager
@@ -130,7 +147,8 @@ def _child(work: Callable[[], Any], read_fd: int, write_fd: int, threads: int) -
         try:
             message: tuple = ("returned", work())
         except BaseException as exc:  # noqa: BLE001 - reported to the parent as the work's failure
-            message = ("raised", raised_text(exc))
+            user = _user_error(exc)
+            message = ("raised", raised_text(exc)) if user is None else ("input", (raised_text(exc), *user))
         try:
             data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
         except BaseException as exc:  # noqa: BLE001 - an unpicklable value
@@ -265,12 +283,18 @@ def _decoded(data: bytes) -> Outcome:
     except Exception as exc:  # noqa: BLE001 - whatever came back, it is not a result
         return Outcome(failure=f"what its process sent back could not be read ({type(exc).__name__}: {exc})",
                        kind="unsendable")
-    if not (isinstance(message, tuple) and len(message) == 2 and message[0] in ("returned", "raised",
+    if not (isinstance(message, tuple) and len(message) == 2 and message[0] in ("returned", "raised", "input",
                                                                                  "unsendable")):
         return Outcome(failure="what its process sent back is not a result", kind="unsendable")
     kind, value = message
     if kind == "returned":
         return Outcome(value)
+    if kind == "input":
+        if not (isinstance(value, tuple) and len(value) == 4 and isinstance(value[0], str)
+                and type(value[1]) is int and value[1] in USER_ERROR_CODES and isinstance(value[2], str)
+                and (value[3] is None or isinstance(value[3], str))):
+            return Outcome(failure="what its process sent back is not a result", kind="unsendable")
+        return Outcome(failure=value[0], kind="raised", user_error=(value[1], value[2], value[3]))
     if kind == "raised":
         return Outcome(failure=str(value), kind="raised")
     return Outcome(failure=f"what it returned could not be sent back from its process ({value})", kind="unsendable")

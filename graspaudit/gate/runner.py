@@ -37,6 +37,9 @@ class Run:
     refusal: UnsafeModelError | None  #: set when the model file was refused (file_safety FAILs)
     timeouts: dict[str, float]  #: the time limit each check and scenario ran under
     isolated: bool  #: each ran in a child process of its own (else in this one)
+    #: the first error a check raised about the user's input or a plugin (exit 3 or 6): its check
+    #: is an ERROR in the report, and a command that runs a fixed policy ends with this line
+    user_error: GraspauditError | None = None
 
     @property
     def isolation(self) -> str:
@@ -93,6 +96,7 @@ def _checks(model_path: Path, options: LoadOptions, policy: Policy, today: _dt.d
             "budget": policy.budget, "data": policy.data}
     results: list[CheckResult] = []
     timeouts: dict[str, float] = {}
+    user_error: GraspauditError | None = None
     for name, required in wanted:
         check = registry.checks.get(name)
         if check is None:
@@ -108,6 +112,8 @@ def _checks(model_path: Path, options: LoadOptions, policy: Policy, today: _dt.d
         context = {**base, "limits": dict(policy.limits.get(name, {})), "stage_results": []}
         started = time.perf_counter()
         outcome = _run(lambda: _check_work(check, context), timeouts[name], threads)
+        if outcome.user_error is not None and user_error is None:
+            user_error = _rebuilt_error(*outcome.user_error)
         result, stages = _received(check, outcome, taken | {r.check for r in results})
         for stage in stages:  # a multi-stage check (the scan) reports each stage too
             if not timed:
@@ -127,7 +133,13 @@ def _checks(model_path: Path, options: LoadOptions, policy: Policy, today: _dt.d
                                  {r.check for r in results}))
     source = grasp_model.source.to_dict() if grasp_model is not None and grasp_model.source else \
         {k: info.get(k) for k in ("path", "format", "kind", "sha256", "size_bytes")}
-    return Run(apply_policy(results, policy, today), source, refusal, timeouts, threads is not None)
+    return Run(apply_policy(results, policy, today), source, refusal, timeouts, threads is not None, user_error)
+
+
+def _rebuilt_error(code: int, message: str, hint: str | None) -> GraspauditError:
+    from graspaudit.errors import BadInputError, PluginError
+
+    return (PluginError if code == int(PluginError.exit_code) else BadInputError)(message, hint=hint)
 
 
 def _run(work: Callable[[], Any], timeout_s: float, threads: int | None) -> Outcome:
