@@ -53,8 +53,22 @@ def differences(expected, actual, where: str = ""):
             yield f"{where} (length)", len(expected), len(actual)
         for i, (e, a) in enumerate(zip(expected, actual)):
             yield from differences(e, a, f"{where}[{i}]")
-    elif expected != actual:
+    elif isinstance(expected, float) and not _float_equal(expected, actual):
         yield where, expected, actual
+    elif not isinstance(expected, float) and expected != actual:
+        yield where, expected, actual
+
+
+#: how far a float may lie from its golden value: float32 sums taken in another order (a forked
+#: check on another thread count than the run that made the golden file) move the seventh digit;
+#: a finding that changes moves far more
+FLOAT_RTOL = 1e-6
+
+
+def _float_equal(expected: float, actual: float) -> bool:
+    if expected == actual:
+        return True
+    return abs(expected - actual) <= FLOAT_RTOL * max(abs(expected), abs(actual))
 
 
 def test_comparable_leaves_out_only_what_varies():
@@ -72,6 +86,12 @@ def test_comparable_leaves_out_only_what_varies():
                     "metrics": "(times)"}]}
     changed = json.loads(json.dumps(report))
     changed["checks"][0]["metrics"]["margin"] = 0.31
+    assert [d[0] for d in differences(golden.comparable(report), golden.comparable(changed))] == \
+        [".checks[0].metrics.margin"]
+    # float32 rounding (the seventh digit) is not a difference; the sixth digit is
+    changed["checks"][0]["metrics"]["margin"] = 0.3 * (1 + 3e-7)
+    assert not list(differences(golden.comparable(report), golden.comparable(changed)))
+    changed["checks"][0]["metrics"]["margin"] = 0.3 * (1 + 3e-6)
     assert [d[0] for d in differences(golden.comparable(report), golden.comparable(changed))] == \
         [".checks[0].metrics.margin"]
 
