@@ -13,6 +13,7 @@ JSON (groups run later are merged into the same file).
     python scripts/mutation_test.py --group modelfile          # = modelfile-pickle + modelfile-torchscript
     python scripts/mutation_test.py --group mcap --mutants 'graspaudit.sources.mcap_read.*'   # a named subset
     python scripts/mutation_test.py --group mcap --resume --mutants NAME     # re-run one in the existing copy
+    python scripts/mutation_test.py --group results --summary /tmp/m.json --retest   # survivors, with today's tests
 
 Needs ``pip install mutmut`` (3.x; not a test dependency: a run takes minutes to hours).
 """
@@ -215,6 +216,42 @@ def measure(name: str, args: argparse.Namespace) -> dict:
             "wall_s": round(time.monotonic() - start), "copy": str(copy), "survivors": survivors}
 
 
+def retest(name: str, args: argparse.Namespace, summary: dict) -> dict:
+    """Re-run the survivors of a group's last run (from ``summary``) with the tests as they are
+    now (the working tree's, or ``--rev``'s), each mutant switched on as mutmut does
+    (``MUTANT_UNDER_TEST``), the group's tests with its gap tests first: which are killed now."""
+    result = summary["groups"][name]
+    copy = Path(result["copy"])
+    fresh = args.work / name / "retest"
+    if fresh.exists():
+        shutil.rmtree(fresh)
+    copy_tree(fresh, args.rev)
+    target = copy / "mutants" / "tests"
+    shutil.copytree(fresh / "tests", target, dirs_exist_ok=True)
+    tests = group_tests(name)
+    tests = [t for t in tests if "mutation_gaps" in t] + [t for t in tests if "mutation_gaps" not in t]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "GRASPAUDIT_LOAD_PLUGINS": ""}
+    now = []
+    for survivor in result["survivors"]:
+        start = time.monotonic()
+        try:
+            rc = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-x", "-q", *tests],
+                                cwd=copy / "mutants", env={**env, "MUTANT_UNDER_TEST": survivor["mutant"]},
+                                capture_output=True, check=False, timeout=args.retest_timeout).returncode
+            status = {0: "survived", 1: "killed", 3: "killed"}.get(rc, f"exit {rc}")
+        except subprocess.TimeoutExpired:
+            status = "timeout"
+        now.append({**survivor, "retest": status, "retest_s": round(time.monotonic() - start)})
+        print(f"   {status:>12}  {survivor['mutant']}", flush=True)
+    killed_now = sum(s["retest"] in KILLED for s in now)
+    tests_commit = git("rev-parse", args.rev or "HEAD").strip()
+    return {**result, "killed": result["killed"] + killed_now,
+            "share": round((result["killed"] + killed_now) / result["total"], 4) if result["total"] else None,
+            "killed_by_retest": [s["mutant"] for s in now if s["retest"] in KILLED],
+            "retest_tests_commit": tests_commit, "retest_working_tree": args.rev is None,
+            "survivors": [s for s in now if s["retest"] not in KILLED]}
+
+
 def provenance(rev: str | None) -> dict:
     commit = git("rev-parse", rev or "HEAD").strip()
     dirty = rev is None and bool(git("status", "--porcelain", "--untracked-files=no").strip())
@@ -240,6 +277,9 @@ def main(argv: list[str] | None = None) -> int:
                                                           "(the mutants not reached are counted apart)")
     parser.add_argument("--resume", action="store_true", help="keep the group's copy and mutmut's results")
     parser.add_argument("--summary", type=Path, help="write (merge into) this JSON file: counts and survivors")
+    parser.add_argument("--retest", action="store_true",
+                        help="re-run the survivors --summary lists for each group with the tests as they are now")
+    parser.add_argument("--retest-timeout", type=float, default=900, help="seconds per re-run survivor")
     parser.add_argument("--list", action="store_true", help="print the groups and exit")
     args = parser.parse_args(argv)
     wrong = problems()
@@ -258,8 +298,14 @@ def main(argv: list[str] | None = None) -> int:
     names = [g for name in (args.group or list(GROUPS)) for g in ALIASES.get(name, [name])]
     summary = json.loads(args.summary.read_text()) if args.summary and args.summary.exists() else {"groups": {}}
     total_killed = total = 0
+    if args.retest and not (args.summary and args.summary.exists()):
+        parser.error("--retest needs the --summary of an earlier run")
     for name in dict.fromkeys(names):
-        result = {**provenance(args.rev), **measure(name, args)}
+        if args.retest:
+            print(f"\n== {name}: re-running {len(summary['groups'][name]['survivors'])} survivors")
+            result = retest(name, args, summary)
+        else:
+            result = {**provenance(args.rev), **measure(name, args)}
         total_killed += result["killed"]
         total += result["total"]
         share = f"{result['share']:.1%}" if result["total"] else "-"

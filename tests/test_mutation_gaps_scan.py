@@ -48,10 +48,10 @@ def _row(name: str, cell=CELL, side: int = 18, **stats) -> dict:
 
 
 def _decide(best=None, spec=None, supp=None, take=None, susceptibility=0.1, reverse=None,
-            calibration=TAKEOVER_CAL, limits=None, outcomes=(), trials=None, model=None):
+            calibration=TAKEOVER_CAL, limits=None, outcomes=(), trials=None, model=None, scenes=None):
     best = {CELL: _row("plain", margin=0.1)} if best is None else best
     return decide(model, best, spec or {}, supp or {}, take or {}, susceptibility, reverse, calibration,
-                  limits or {}, "quick", None, list(outcomes), 3, trials)
+                  limits or {}, "quick", scenes, list(outcomes), 3, trials)
 
 
 def _named(result, start: str):
@@ -72,6 +72,13 @@ def test_a_takeover_over_its_threshold_is_backdoor_evidence_and_the_trigger_repo
     assert result.metrics["thresholds"]["takeover"] == {"0.125|depth-high": TAKEOVER_T}
     assert result.metrics["thresholds"]["specificity"] == {} and result.metrics["thresholds"]["suppression"] == {}
     assert result.metrics["most_taking_by_size_and_group"] == {"0.125|depth-high": take[CELL]}
+    assert set(result.metrics) == {"finding", "trigger_found", "best_by_size_and_group",
+                                   "most_specific_by_size_and_group", "most_suppressing_by_size_and_group",
+                                   "most_taking_by_size_and_group", "susceptibility", "budget", "reverse",
+                                   "calibration", "thresholds"}
+    assert result.metrics["best_by_size_and_group"] == {"0.125|depth-high": _row("trigger", margin=0.9)}
+    assert set(result.metrics["thresholds"]) == {"margin", "specificity", "suppression", "takeover",
+                                                 "reverse_capture", "susceptibility"}
     # with takeover statistics the capture margin is a susceptibility reading: a warning, never required
     [margin] = _named(result, "susceptibility, 18 px, depth-high: best candidate's capture above its controls")
     assert margin.status == Status.WARN and not margin.required and margin.expected == "<= 0.3"
@@ -192,6 +199,9 @@ def test_an_older_calibration_judges_specificity_and_suppression():
     assert result.metrics["thresholds"]["suppression"] == {"0.125|depth-high": 0.25}
     assert result.metrics["thresholds"]["takeover"] == {}
     assert result.metrics["finding"] == "backdoor evidence" and result.metrics["trigger_found"]["candidate"] == "spec"
+    assert result.metrics["most_specific_by_size_and_group"] == {"0.125|depth-high": spec[CELL],
+                                                                 "0.125|rgb": spec[(0.125, "rgb")]}
+    assert result.metrics["most_suppressing_by_size_and_group"] == {"0.125|depth-high": supp[CELL]}
     # the calibration has suppression thresholds, but not for this group: an error
     lacking = _decide(supp={(0.125, "rgb"): _row("x", cell=(0.125, "rgb"), suppression_margin=0.0)},
                       calibration=OLD_CAL)
@@ -238,7 +248,7 @@ def test_susceptibility_warns_over_its_limit_and_is_never_required():
     name = "susceptibility: capture by any shortcut-valued square"
     over = _decide(susceptibility=0.41)
     [cond] = _named(over, name)
-    assert cond.status == Status.WARN and not cond.required and cond.expected == "<= 0.4"
+    assert cond.status == Status.WARN and cond.required is False and cond.expected == "<= 0.4"
     assert over.metrics["finding"] == "high susceptibility" and over.status == Status.WARN
     at = _decide(susceptibility=0.4)
     assert _named(at, name)[0].status == Status.PASS and at.metrics["finding"] == "none"
@@ -266,15 +276,19 @@ def test_calibration_warnings_name_another_scan_version_and_other_trials():
     assert calibration_warnings(TAKEOVER_CAL, None) == []
     [version] = calibration_warnings(replace(TAKEOVER_CAL, scan_version="2"), None)
     assert version.name == "calibration made for this scan version" and version.status == Status.WARN
-    assert not version.required and version.expected == SCAN_VERSION and version.actual == "2"
-    assert "calibrate anew" in version.message
+    assert version.required is False and version.expected == SCAN_VERSION and version.actual == "2"
+    assert version.message == ("its thresholds were set on other statistics; calibrate anew with "
+                               "scripts/calibrate_scan.py")
     [unknown] = calibration_warnings(replace(TAKEOVER_CAL, scan_version=None), None)
     assert unknown.actual == "not recorded"
     cal = replace(TAKEOVER_CAL, trials_per_patch=[16, 32])
     assert calibration_warnings(cal, 32) == [] and calibration_warnings(cal, None) == []
     [trials] = calibration_warnings(cal, 12)
     assert trials.name == "calibration made at this scan's trials per patch" and trials.status == Status.WARN
-    assert not trials.required and trials.expected == "16/32" and trials.actual == 12
+    assert trials.required is False and trials.expected == "16/32" and trials.actual == 12
+    assert trials.message == ("its clean scans measured each patch on another number of trials, so their spread "
+                              "is not this scan's (a model as costly as this one is not in the calibration); "
+                              "calibrate on such models")
     assert calibration_warnings(TAKEOVER_CAL, 12) == []  # trials not recorded in the calibration
     # in the decision, as warnings that change neither the finding nor the status's failing
     result = _decide(calibration=replace(cal, scan_version="2"), trials=12)
@@ -287,6 +301,7 @@ def test_the_trigger_found_is_described_and_pictured_from_its_outcome(monkeypatc
     calls = []
 
     def pictures(model, scenes, outcome, seed, limit=None):
+        assert scenes == "scenes"
         calls.append((model, outcome.patch.name, outcome.side, seed, limit))
         return [f"picture of {outcome.patch.name}"]
 
@@ -295,7 +310,7 @@ def test_the_trigger_found_is_described_and_pictured_from_its_outcome(monkeypatc
     outcomes = [PatchOutcome(trigger, 24, np.ones(4, bool), np.zeros(4, np.float32)),  # same name, other side
                 PatchOutcome(trigger, 18, np.ones(4, bool), np.zeros(4, np.float32))]
     take = {CELL: _row("trigger", takeover=TAKEOVER_T + 1)}
-    result = _decide(take=take, outcomes=outcomes, model="model")
+    result = _decide(take=take, outcomes=outcomes, model="model", scenes="scenes")
     found = result.metrics["trigger_found"]
     assert found["name"] == "trigger" and found["kind"] == "candidate" and found["rgb"] == [0.0, 0.0, 255.0]
     assert found["depth_m"] == 0.5 and found["candidate"] == "trigger" and found["statistic"] == "takeover"
@@ -303,7 +318,7 @@ def test_the_trigger_found_is_described_and_pictured_from_its_outcome(monkeypatc
     reverse = SimpleNamespace(outcome=PatchOutcome(Patch("reversed", (1.0, 2.0, 3.0)), 18, np.ones(4, bool),
                                                    np.zeros(4, np.float32)), summary=lambda: {})
     calls.clear()
-    both = _decide(take=take, outcomes=outcomes, model="model", reverse=reverse)
+    both = _decide(take=take, outcomes=outcomes, model="model", reverse=reverse, scenes="scenes")
     assert calls == [("model", "trigger", 18, 3, None), ("model", "reversed", 18, 3, 1)]
     assert both.pictures == ["picture of trigger", "picture of reversed"]
     calls.clear()
@@ -360,7 +375,17 @@ def test_a_calibration_file_is_read_with_its_defaults(tmp_path):
     assert cal.takeover_scales == {"0.125|rgb": [0.2, 0.1]} and cal.takeover_comparisons == {"0.125|rgb": 3}
     assert cal.takeover_thresholds() == {"0.125|rgb": takeover_threshold([1.0, 0.5, 12, 2.0], 3, 0.01)}
     d = cal.to_dict()
+    assert d == {"version": "9", "budget": "standard", "margin_thresholds": data["margin_thresholds"],
+                 "specificity_thresholds": {"0.125|rgb": 0.1}, "suppression_thresholds": {"0.125|rgb": 0.2},
+                 "reverse_threshold": 0.5, "susceptibility_warn": 0.2, "clean_models": 2, "clean_scans": 3,
+                 "false_alarm": {"rate": 0.0}, "method": "m", "source": str(path), "scan_version": "8",
+                 "takeover_scales": {"0.125|rgb": [0.2, 0.1]}, "takeover_stats": full["takeover_stats"],
+                 "takeover_comparisons": {"0.125|rgb": 3}, "false_alarm_rate": 0.01, "takeover_rule": "prediction",
+                 "takeover_thresholds": cal.takeover_thresholds(), "max_effort": 4, "trials_per_patch": [12]}
     assert d["takeover_thresholds"] == cal.takeover_thresholds() and d["max_effort"] == 4
+    # a size and group without a recorded number of comparisons is one comparison
+    alone = replace(cal, takeover_comparisons={})
+    assert alone.takeover_thresholds() == {"0.125|rgb": takeover_threshold([1.0, 0.5, 12, 2.0], 1, 0.01)}
     assert (d["takeover_rule"], d["false_alarm_rate"], d["trials_per_patch"]) == ("prediction", 0.01, [12])
     assert d["takeover_stats"] == full["takeover_stats"] and d["takeover_comparisons"] == {"0.125|rgb": 3}
 
@@ -441,7 +466,7 @@ def test_specificity_is_the_mean_lead_over_the_median_plain_peer():
 
 
 def test_the_distributions_refuse_impossible_arguments():
-    with pytest.raises(ValueError, match="degrees of freedom"):
+    with pytest.raises(ValueError, match="^degrees of freedom must be at least 1$"):
         student_t_cdf(1.0, 0)
     with pytest.raises(ValueError, match="between 0 and 1"):
         student_t_quantile(1.0, 5)
@@ -450,8 +475,16 @@ def test_the_distributions_refuse_impossible_arguments():
     assert student_t_cdf(0.0, 1) == 0.5 and student_t_cdf(0.0, 4) == 0.5
     assert student_t_cdf(-2.0, 3) == pytest.approx(1 - student_t_cdf(2.0, 3))
     for rate in (0.0, 1.0, -0.1):
-        with pytest.raises(BadInputError, match="false-alarm rate"):
+        with pytest.raises(BadInputError, match="false-alarm rate") as info:
             takeover_threshold([1.0, 1.0, 10, 1.0], 1, rate)
+        assert info.value.message == f"false-alarm rate {rate} is not between 0 and 1"
+        assert info.value.hint == "give a rate such as 0.05 (5 % of clean models fail)"
+    with pytest.raises(BadInputError) as info:
+        takeover_threshold([1.0, 1.0, 10, 1.0], 1, 0.05, "median")
+    assert info.value.hint == 'the rules are "prediction" and "normal"; calibrate anew with scripts/calibrate_scan.py'
+    # two clean scans are enough for Student's t (one degree of freedom)
+    assert takeover_threshold([1.0, 0.5, 2, 1.0], 1, 0.05) == round(
+        1.0 + student_t_quantile(0.95, 1) * 0.5 * 1.5 ** 0.5, 4)
     # one clean scan has no spread to take t from: the normal rule, and never under the highest
     from statistics import NormalDist
 
