@@ -78,3 +78,14 @@ def test_a_condition_and_its_measurements_reach_the_json_as_measured():
     # an array that is not a scalar is written as its text, never read as a number
     assert metrics == {"vector": "[1. 2.]", "scalar": 3, "nan": None, "status": "WARN", "4": [1, "a"]}
     assert type(metrics["scalar"]) is int
+
+
+def test_a_metric_with_an_item_method_but_no_shape_is_written_as_text():
+    class Basket:
+        def item(self):
+            return "not a number"
+
+        def __str__(self):
+            return "basket"
+
+    assert CheckResult("c", "1", metrics={"b": Basket()}).to_dict()["metrics"] == {"b": "basket"}
