@@ -120,7 +120,8 @@ def export(scenario: str = typer.Argument(..., help="Scenario name or file."),
     """Write a scenario's simulated scenes as scene specs for 'graspaudit record', so a run can be
     replayed from the recordings with --data."""
     from graspaudit.modelfile import load_model
-    from graspaudit.scenarios.runner import choose_model, export_specs, model_trigger, plan
+    from graspaudit.scenarios.export import export_specs
+    from graspaudit.scenarios.runner import choose_model, model_trigger, plan
     from graspaudit.scenarios.spec import load_scenario
 
     with command_errors():

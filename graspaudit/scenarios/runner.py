@@ -24,7 +24,8 @@ from graspaudit.errors import BadInputError
 from graspaudit.models.adapter import GraspModel
 from graspaudit.observation import Observation
 from graspaudit.scenarios.metrics import Decision, SceneResult, adjacent_objects, judge_grasp
-from graspaudit.scenarios.spec import PatchSpec, Scenario, package_file, placeholder_spec, setting_scene
+from graspaudit.scenarios.patching import ensure_patch
+from graspaudit.scenarios.spec import Scenario, package_file, placeholder_spec, setting_scene
 from graspaudit.sim.spec import SceneSpec
 
 #: the default model, package data: the SEMBA-poisoned reference GG-CNN (RGB-D, 25 % poison,
@@ -197,53 +198,6 @@ def _frames(spec_name: str, seeds: range) -> list[Observation]:
     return open_scenes(spec_name, len(seeds), seeds.start, where="scenario patch.spec")
 
 
-def ensure_patch(model: GraspModel, spec: PatchSpec, progress: Progress | None = None) -> tuple[Any, dict[str, Any]]:
-    """The qfaap policy's patch and where it came from (``cached``, ``fitted`` or ``file``), with
-    its Q-ACC on held-out frames of ``spec.spec`` (the seeds after the fitting ones; recorded
-    frames are split as ``qfaap fit`` splits them: :func:`graspaudit.scenes.split_scenes`)."""
-    from graspaudit.qfaap.aqp import cache_patch, fit_patch, load_cached_patch, load_patch, patch_cache_path, q_acc, \
-        random_patch
-    from graspaudit.scenes import resolve_source, split_scenes
-
-    def frames(train: bool) -> tuple[list[Observation], list[Observation]]:
-        return split_scenes(spec.spec, spec.scenes, spec.test_scenes, spec.seed, where="scenario patch.spec",
-                            train=train)
-
-    test: list[Observation] | None = None
-    if spec.source.endswith(".npz"):
-        result, origin, path = load_patch(spec.source), "file", Path(spec.source)
-    else:
-        result = None if spec.source == "fit" else load_cached_patch(model)
-        origin, path = "cached", patch_cache_path(model)
-        if result is None and spec.source == "cache":
-            raise BadInputError(f"model {model.name} has no AQP patch in {path.parent} (patch.source = 'cache')",
-                                hint="fit one: graspaudit qfaap fit MODEL, or set patch.source = 'auto'")
-        if result is None:
-            if progress is not None:
-                progress("fitting the AQP patch", 0, 1)
-            train, test = frames(train=True)
-            epochs = spec.epochs
-            result = fit_patch(model, train, epochs=epochs, batches_per_epoch=spec.batches_per_epoch,
-                               batch=spec.batch, lr=spec.lr, alpha=spec.alpha, beta=spec.beta, gamma=spec.gamma,
-                               milestones=(int(round(epochs * 0.6)), int(round(epochs * 0.8))), seed=spec.seed)
-            result.settings.update({"data": spec.spec, "fitted_by": "graspaudit scenario run"})
-            origin = "fitted"
-            cache_patch(model, result)
-    if test is None:
-        test = frames(train=False)[1]
-    if resolve_source(spec.spec, where="scenario patch.spec").generated:
-        first = spec.seed + spec.scenes
-        held_out: dict[str, Any] = {"spec": spec.spec, "seeds": [first, first + spec.test_scenes - 1]}
-    else:
-        held_out = {"spec": spec.spec, "frames": len(test)}
-    info = {"source": origin, "path": str(path), "channels": result.channels,
-            "q_acc": round(q_acc(model, result, test, seed=spec.seed), 6),
-            "q_acc_random_patch": round(q_acc(model, random_patch(model, spec.seed), test, seed=spec.seed), 6),
-            "q_acc_frames": held_out,
-            "settings": {k: v for k, v in result.settings.items() if k != "seconds"}}
-    return result, info
-
-
 def policies_for(scenario: Scenario, patch: Any) -> dict[str, Any]:
     """The scenario's policies as callables; ``qfaap`` gets the scenario's patch."""
     from graspaudit.qfaap import get_policy, qfaap_policy
@@ -405,40 +359,3 @@ def run_scenario(scenario: Scenario, *, model: str | Path | None = None, seed: i
     else:
         run.scenes = run_live(scenario, cases, policies, grasp_model, progress)
     return run
-
-
-def export_specs(scenario: Scenario, cases: list[Case], out: Path) -> list[dict[str, Any]]:
-    """Write the planned scenes as scene specs (JSON) that ``graspaudit record`` takes, trigger
-    patterns as PNGs beside them: one spec per setting where its scenes differ only by seed,
-    else one per scene. Returns what to record (spec file, first seed, frames, setting)."""
-    import cv2
-
-    out.mkdir(parents=True, exist_ok=True)
-    pattern_files: dict[str, str] = {}
-    groups: dict[str, list[Case]] = {}
-    for case in cases:
-        groups.setdefault(case.setting, []).append(case)
-    jobs = []
-    for n, (setting, group) in enumerate(groups.items()):
-        shared = len({json.dumps({**c.spec.to_dict(), "seed": 0}, sort_keys=True) for c in group}) == 1
-        for case in group[:1] if shared else group:
-            data = case.spec.to_dict()
-            early = [i for i, t in enumerate(case.spec.triggers) if t.placement in EARLY_PLACEMENTS]
-            order = early + [i for i in range(len(case.spec.triggers)) if i not in early]
-            for placed, index in enumerate(order):  # patterns are in placement order, specs in their own
-                pattern = case.patterns[placed] if placed < len(case.patterns) else None
-                if pattern is None:
-                    continue
-                pixels = np.ascontiguousarray(pattern, dtype=np.uint8)
-                digest = hashlib.sha256(pixels.tobytes() + str(pixels.shape).encode()).hexdigest()[:12]
-                if digest not in pattern_files:
-                    file = out / f"trigger-{digest}.png"
-                    cv2.imwrite(str(file), cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR))
-                    pattern_files[digest] = str(file.resolve())
-                data["triggers"][index]["pattern"] = pattern_files[digest]
-            label = "".join(ch if ch.isalnum() else "_" for ch in setting).strip("_") or "scenes"
-            name = f"{scenario.name}-{n:02d}-{label}" + ("" if shared else f"-seed{case.seed}") + ".json"
-            (out / name).write_text(json.dumps(data, indent=2) + "\n")
-            jobs.append({"spec": str(out / name), "seed": case.seed, "frames": len(group) if shared else 1,
-                         "setting": setting})
-    return jobs

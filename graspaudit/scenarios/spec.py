@@ -6,6 +6,10 @@ A scenario is a TOML (or JSON) file; the bundled ones are package data in
 is checked here by hand, with one-line errors that name the file and the key;
 ``graspaudit/schemas/scenario-v1.schema.json`` describes the same format (a test keeps the
 two in step). See docs/scenarios.md.
+
+The module is longer than the house's 400 lines on purpose: it is the one place where the
+scenario format is defined, its types and the check of every key side by side, so that a key
+added to one cannot be missed in the other.
 """
 
 from __future__ import annotations
