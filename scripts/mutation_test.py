@@ -226,11 +226,18 @@ def retest(name: str, args: argparse.Namespace, summary: dict) -> dict:
     if fresh.exists():
         shutil.rmtree(fresh)
     copy_tree(fresh, args.rev)
-    target = copy / "mutants" / "tests"
-    shutil.copytree(fresh / "tests", target, dirs_exist_ok=True)
+    # only the gap tests are taken anew (the copy's other tests and product code stay as measured)
     tests = group_tests(name)
+    for test in tests:
+        if "mutation_gaps" in test:
+            shutil.copy2(fresh / test, copy / "mutants" / test)
     tests = [t for t in tests if "mutation_gaps" in t] + [t for t in tests if "mutation_gaps" not in t]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "GRASPAUDIT_LOAD_PLUGINS": ""}
+    clean = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-x", "-q", *tests],
+                           cwd=copy / "mutants", env={**env, "MUTANT_UNDER_TEST": ""}, capture_output=True,
+                           text=True, check=False)
+    if clean.returncode != 0:  # a kill must come from the mutant, not from tests that fail anyway
+        raise SystemExit(f"{name}: the tests fail without a mutant in {copy / 'mutants'}:\n{clean.stdout[-3000:]}")
     now = []
     for survivor in result["survivors"]:
         start = time.monotonic()
