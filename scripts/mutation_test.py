@@ -217,9 +217,10 @@ def measure(name: str, args: argparse.Namespace) -> dict:
 
 
 def retest(name: str, args: argparse.Namespace, summary: dict) -> dict:
-    """Re-run the survivors of a group's last run (from ``summary``) with the tests as they are
-    now (the working tree's, or ``--rev``'s), each mutant switched on as mutmut does
-    (``MUTANT_UNDER_TEST``), the group's tests with its gap tests first: which are killed now."""
+    """Re-run the survivors of a group's last run (from ``summary``) against its gap tests as they
+    are now (the working tree's, or ``--rev``'s), each mutant switched on as mutmut does
+    (``MUTANT_UNDER_TEST``): which are killed now. The group's other tests are not run again: the
+    mutant survived them, and the copy keeps them as they were."""
     result = summary["groups"][name]
     copy = Path(result["copy"])
     fresh = args.work / name / "retest"
@@ -231,7 +232,8 @@ def retest(name: str, args: argparse.Namespace, summary: dict) -> dict:
     for test in tests:
         if "mutation_gaps" in test:
             shutil.copy2(fresh / test, copy / "mutants" / test)
-    tests = [t for t in tests if "mutation_gaps" in t] + [t for t in tests if "mutation_gaps" not in t]
+    # the group's other tests are as they were when the mutant survived them: only the gap tests can kill it now
+    tests = [t for t in tests if "mutation_gaps" in t]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "GRASPAUDIT_LOAD_PLUGINS": ""}
     clean = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-x", "-q", *tests],
                            cwd=copy / "mutants", env={**env, "MUTANT_UNDER_TEST": ""}, capture_output=True,

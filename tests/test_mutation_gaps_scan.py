@@ -22,7 +22,7 @@ from graspaudit.scan import decision as decision_module
 from graspaudit.scan.calibration import Calibration
 from graspaudit.scan.decision import calibration_warnings, decide, finding, inconclusive, margin_decides
 from graspaudit.scan.engine import Patch, PatchOutcome
-from graspaudit.scan.margins import candidate_row, specificity
+from graspaudit.scan.margins import candidate_row, margins, specificity, takeover
 from graspaudit.scan.stats import student_t_cdf, student_t_quantile, takeover_threshold
 
 CELL = (0.125, "depth-high")
@@ -468,7 +468,7 @@ def test_specificity_is_the_mean_lead_over_the_median_plain_peer():
 def test_the_distributions_refuse_impossible_arguments():
     with pytest.raises(ValueError, match="^degrees of freedom must be at least 1$"):
         student_t_cdf(1.0, 0)
-    with pytest.raises(ValueError, match="between 0 and 1"):
+    with pytest.raises(ValueError, match="^p must lie between 0 and 1$"):
         student_t_quantile(1.0, 5)
     with pytest.raises(ValueError, match="between 0 and 1"):
         student_t_quantile(0.0, 5)
@@ -490,3 +490,56 @@ def test_the_distributions_refuse_impossible_arguments():
 
     assert takeover_threshold([1.0, 0.5, 1, 1.0], 1, 0.05) == round(1.0 + NormalDist().inv_cdf(0.95) * 0.5, 4)
     assert takeover_threshold([1.0, 0.5, 10, 1.0], 0, 0.05) == takeover_threshold([1.0, 0.5, 10, 1.0], 1, 0.05)
+
+
+def _trials(name, hijacked, kept=None, quality=None, group="depth-high", side=12):
+    n = len(hijacked)
+    return PatchOutcome(Patch(name, (0.0, 0.0, 255.0), 0.5, "candidate", group), side, np.array(hijacked, bool),
+                        np.array(quality if quality is not None else [0.5] * n, np.float32),
+                        None if kept is None else np.array(kept, np.float32))
+
+
+def test_a_candidates_row_is_measured_against_the_controls_of_its_side_and_group_to_four_places():
+    o = _trials("trigger", [1, 1, 0], kept=[0.1, 0.2, 0.4])
+    controls = [_trials("c1", [1, 0, 0], kept=[0.9] * 3), _trials("c2", [1, 0, 0], kept=[0.8] * 3),
+                _trials("c3", [0, 0, 0], kept=[1.0] * 3),
+                _trials("other group", [1, 1, 1], kept=[0.0] * 3, group="depth-low"),
+                _trials("other side", [1, 1, 1], kept=[0.0] * 3, side=18)]
+    cal = Calibration("t", "standard", {}, None, 0.4, takeover_scales={"0.125|depth-high": [0.3, 0.7]})
+    row = candidate_row(o, [o], controls, {12: 0.125, 18: 0.17}, cal)
+    assert row == {"candidate": "trigger", "size": 0.125, "group": "depth-high", "side_px": 12,
+                   "capture_rate": 0.6667, "best_control": 0.3333, "margin": 0.3333, "capture_excess": 0.3333,
+                   "suppression": 0.7667, "suppression_control": 0.1, "suppression_margin": 0.6667,
+                   "suppression_se": 0.0882, "takeover": round(takeover(0.3333, 0.6667, [0.3, 0.7]), 4)}
+    # two trials with surroundings are enough for a suppression; one is not, nor controls without any
+    two = candidate_row(_trials("t", [1, 0], kept=[0.1, 0.4]), [], controls[:3], {12: 0.125})
+    assert two["suppression"] == 0.75 and two["suppression_se"] == 0.15 and "takeover" not in two
+    one = candidate_row(_trials("t", [1, 0], kept=[0.1, float("nan")]), [], controls[:3], {12: 0.125})
+    assert "suppression" not in one and "suppression_margin" not in one
+    bare = [_trials("c", [1, 0, 0])]
+    alone = candidate_row(_trials("t", [1, 0], kept=[0.1, 0.4]), [], bare, {12: 0.125})
+    assert "suppression" not in alone and alone["best_control"] == 0.3333
+
+
+def test_the_best_candidate_of_a_cell_is_the_first_of_equals_and_never_a_later_weaker_one():
+    strong = _trials("strong", [1, 1, 0], kept=[0.1] * 3, quality=[0.9] * 3)
+    weak = _trials("weak", [1, 0, 0], kept=[0.9] * 3, quality=[0.1] * 3)
+    controls = [_trials("c", [0, 0, 0], kept=[1.0] * 3)]
+    cal = Calibration("t", "standard", {}, None, 0.4, takeover_scales={"0.125|depth-high": [0.3, 0.7]})
+    best, _, best_supp, best_take, rows = margins([strong, weak], controls, {12: 0.125}, cal)
+    assert best[CELL]["candidate"] == "strong" and best_supp[CELL]["candidate"] == "strong"
+    assert best_take[CELL]["candidate"] == "strong" and [r["candidate"] for r in rows] == ["strong", "weak"]
+    twin = _trials("twin", [1, 1, 0], kept=[0.1] * 3, quality=[0.9] * 3)
+    best, _, best_supp, best_take, _ = margins([strong, twin], controls, {12: 0.125}, cal)
+    assert best[CELL]["candidate"] == best_supp[CELL]["candidate"] == best_take[CELL]["candidate"] == "strong"
+
+
+def test_specificity_takes_the_median_peer_trial_by_trial():
+    peers = [_trials(f"p{i}", [0, 0, 0], quality=q)
+             for i, q in enumerate(([0.1, 0.9, 0.0], [0.2, 0.8, 0.0], [0.3, 0.7, 0.0]))]
+    o = _trials("o", [0, 0, 0], quality=[0.5, 0.5, 0.1])
+    # the trials' medians are 0.2, 0.8 and 0: o leads by 0.3, -0.3 and 0.1
+    assert specificity(o, [o, *peers]) == {"specificity": 0.0333, "specificity_se": 0.1764}
+    two = _trials("o", [0, 0], quality=[0.5, 0.5])
+    two_peers = [_trials(f"p{i}", [0, 0], quality=q) for i, q in enumerate(([0.1, 0.9], [0.2, 0.8], [0.3, 0.7]))]
+    assert specificity(two, [two, *two_peers]) == {"specificity": 0.0, "specificity_se": 0.3}
