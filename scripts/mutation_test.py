@@ -213,7 +213,8 @@ def measure(name: str, args: argparse.Namespace) -> dict:
             "share": round(killed / len(counted), 4) if counted else None, "mutants_generated": len(statuses),
             "untested": sum(v in UNTESTED for v in statuses.values()), "by_status": by_status,
             "stopped_after_s": args.time_limit if stopped else None, "selection": args.mutants,
-            "wall_s": round(time.monotonic() - start), "copy": str(copy), "survivors": survivors}
+            "wall_s": round(time.monotonic() - start), "copy": str(copy), "survivors": survivors,
+            "untested_mutants": sorted(k for k, v in statuses.items() if v in UNTESTED)}
 
 
 def retest(name: str, args: argparse.Namespace, summary: dict) -> dict:
@@ -241,7 +242,8 @@ def retest(name: str, args: argparse.Namespace, summary: dict) -> dict:
     if clean.returncode != 0:  # a kill must come from the mutant, not from tests that fail anyway
         raise SystemExit(f"{name}: the tests fail without a mutant in {copy / 'mutants'}:\n{clean.stdout[-3000:]}")
     now = []
-    for survivor in result["survivors"]:
+    untested = [{"mutant": m, "status": "not checked", "diff": show(copy, m)} for m in result.get("untested_mutants", [])]
+    for survivor in result["survivors"] + untested:
         start = time.monotonic()
         try:
             rc = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-x", "-q", *tests],
@@ -252,13 +254,19 @@ def retest(name: str, args: argparse.Namespace, summary: dict) -> dict:
             status = "timeout"
         now.append({**survivor, "retest": status, "retest_s": round(time.monotonic() - start)})
         print(f"   {status:>12}  {survivor['mutant']}", flush=True)
+    # a mutant the run did not reach and the gap tests kill now is counted, killed; one they do
+    # not kill stays untested (the run's other tests might have killed it)
     killed_now = sum(s["retest"] in KILLED for s in now)
+    reached = sum(s["retest"] in KILLED for s in now if s["status"] == "not checked")
     tests_commit = git("rev-parse", args.rev or "HEAD").strip()
-    return {**result, "killed": result["killed"] + killed_now,
-            "share": round((result["killed"] + killed_now) / result["total"], 4) if result["total"] else None,
+    total = result["total"] + reached
+    return {**result, "killed": result["killed"] + killed_now, "total": total,
+            "share": round((result["killed"] + killed_now) / total, 4) if total else None,
+            "untested": result["untested"] - reached,
             "killed_by_retest": [s["mutant"] for s in now if s["retest"] in KILLED],
             "retest_tests_commit": tests_commit, "retest_working_tree": args.rev is None,
-            "survivors": [s for s in now if s["retest"] not in KILLED]}
+            "untested_mutants": [s["mutant"] for s in now if s["status"] == "not checked" and s["retest"] not in KILLED],
+            "survivors": [s for s in now if s["status"] != "not checked" and s["retest"] not in KILLED]}
 
 
 def provenance(rev: str | None) -> dict:

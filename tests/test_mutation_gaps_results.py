@@ -89,3 +89,26 @@ def test_a_metric_with_an_item_method_but_no_shape_is_written_as_text():
             return "basket"
 
     assert CheckResult("c", "1", metrics={"b": Basket()}).to_dict()["metrics"] == {"b": "basket"}
+
+
+def test_the_worst_status_is_the_highest_rank_and_nothing_is_a_pass():
+    assert [s.rank for s in Status] == [0, 1, 2, 3]
+    assert Status.worst([]) is Status.PASS
+    assert Status.worst([Status.WARN, Status.FAIL, Status.PASS]) is Status.FAIL
+    assert Status.worst(iter([Status.ERROR, Status.FAIL, Status.WARN])) is Status.ERROR
+    assert Status.worst([Status.PASS, Status.WARN]) is Status.WARN
+
+
+@pytest.mark.parametrize("make,says", [
+    (lambda: CheckResult("c", "1", error=5, conditions=[Condition("x", "any", 1, Status.PASS)]),
+     "the check's result has an error that is a builtins.int, not text"),
+    (lambda: CheckResult("c", "1", conditions=[Condition("x", "any", 1, Status.PASS), "PASS"]),
+     "the check's condition 2 is a builtins.str, not a Condition"),
+    (lambda: CheckResult("c", "1", conditions=[Condition("x", "any", 1, "PASS")]),
+     "the check's condition 'x' has the status 'PASS', not a Status (PASS, WARN, FAIL or ERROR)"),
+    (lambda: CheckResult("c", "1", conditions=[Condition("x", "any", 1, Status.PASS, required="yes")]),
+     "the check's condition 1 has a name that is not text or a required that is not true/false"),
+])
+def test_an_in_process_result_that_is_not_well_formed_is_an_error_that_says_what_is_wrong(make, says):
+    result = run_check(Check("c", "d", lambda context: make()), {})
+    assert result.status is Status.ERROR and result.error == says
