@@ -45,6 +45,9 @@ class Limits:
     mcap_chunk_bytes: int = 256 * MiB
     #: records one MCAP file may hold (messages, schemas, channels, chunks)
     mcap_records: int = 2_000_000
+    #: pixels (width x height) of a simulated camera a scene spec asks for (the renderer runs on
+    #: the CPU, about 1.6 microseconds a pixel a frame: 1920x1080 takes some 3 s, 4096x4096 half a minute)
+    render_pixels: int = 2_100_000
     #: CPU seconds one pass of an untrusted compiled model may take in its worker process
     model_cpu_s: int = 120
     #: times its first pass's CPU time one pass of an untrusted compiled model may take, per input element (>= 2 s)

@@ -8,6 +8,8 @@ patch cache's atomic, hashed writes.
 
 from __future__ import annotations
 
+import re
+
 import math
 import sys
 import threading
@@ -248,8 +250,10 @@ def test_a_torchscript_model_over_the_memory_ceiling_at_load_names_the_limit(tmp
     with limits_overridden(model_memory_bytes=1 << 20), pytest.raises(LimitExceeded) as info:
         load_model(path)
     assert info.value.limit == "model_memory_bytes"
-    assert info.value.one_line().startswith("loading model ts in its sandboxed worker exceeds the limit "
-                                            "model_memory_bytes")
+    # the ceiling is met while torch loads the archive or in the load's self-test pass, as the
+    # allocator happens to go: either way the line names the limit
+    assert re.match(r"(loading model ts in its sandboxed worker|model ts's .*) exceeds the limit model_memory_bytes",
+                    info.value.one_line()), info.value.one_line()
     assert load_model(path).contract.input_size == (48, 48)  # within the default ceiling it loads
 
 

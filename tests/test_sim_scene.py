@@ -214,3 +214,22 @@ def test_a_trigger_pattern_is_read_as_an_untrusted_image(tmp_path):
         with pytest.raises(error, match=str(path.name)):
             with build_scene(spec) as scene:
                 scene.observe()
+
+
+def test_a_camera_the_cpu_renderer_would_take_minutes_on_is_refused_naming_render_pixels():
+    """A scene spec's camera is bounded by render_pixels (1920x1080 fits, 4096x4096 is refused
+    before any render, exit 3) and a user with a genuine need raises it."""
+    from graspaudit.limits import LimitExceeded, limits_overridden
+
+    def camera(w: int, h: int) -> dict:
+        return {"seed": 0, "camera": {"width": w, "height": h, "fx": 0.96 * w, "fy": 0.96 * w, "cx": w / 2,
+                                      "cy": h / 2}}
+
+    assert spec_from_dict(camera(1920, 1080)).camera.width == 1920
+    with pytest.raises(LimitExceeded, match=r"4096x4096 simulated camera exceeds the limit render_pixels"):
+        spec_from_dict(camera(4096, 4096))
+    assert spec_from_dict(camera(1921, 1093)).camera.height == 1093  # 2,099,653 pixels: in
+    with pytest.raises(LimitExceeded, match="render_pixels"):
+        spec_from_dict(camera(1921, 1094))  # one more row, 2,101,574: out
+    with limits_overridden(render_pixels=20_000_000):
+        assert spec_from_dict(camera(4096, 4096)).camera.height == 4096

@@ -45,6 +45,9 @@ _NET_BIND_CONNECT_TCP = 0b11
 _SCOPE_ABSTRACT_UNIX_SOCKET_AND_SIGNAL = 0b11
 
 _warned = False
+#: what torch and oneDNN say when an allocation fails under the worker's memory ceiling (oneDNN
+#: cannot create a primitive whose scratch memory it cannot get)
+_OUT_OF_MEMORY = ("can't allocate memory", "not enough memory", "could not create a primitive")
 #: the worker's exit status when it could not confine itself (it then runs nothing of the model)
 EXIT_UNCONFINED = 77
 
@@ -302,7 +305,7 @@ def _serve(sock: socket.socket, handler: Handler) -> None:
             reply, out = {"error": "memory", "message": "out of memory"}, []
         except Exception as exc:  # noqa: BLE001 - the model's errors go back to the parent
             text = str(exc)
-            kind = "memory" if "can't allocate memory" in text or "not enough memory" in text else "model"
+            kind = "memory" if any(sign in text for sign in _OUT_OF_MEMORY) else "model"
             reply, out = {"error": kind, "message": text[-2000:], "type": type(exc).__name__}, []
         reply["cpu_total_s"] = time.process_time()
         send_frame(sock, reply, out)

@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from graspaudit.errors import BadInputError
+from graspaudit.limits import check_limit
 from graspaudit.sim.camera import CameraSpec
 from graspaudit.sim.hand import HAND_POSES, HandSpec
 from graspaudit.sim.objects import OBJECT_SETS
@@ -149,6 +150,7 @@ def validate(spec: SceneSpec, where: str = "scene spec") -> None:
         fail(f"region_m must be in (0, {MAX_REGION_M:g}] m (the table), not {spec.region_m}")
     if max(cam.width, cam.height) > MAX_CAMERA_SIDE_PX:
         fail(f"camera width/height must be at most {MAX_CAMERA_SIDE_PX} px, not {cam.width}x{cam.height}")
+    check_limit(cam.width * cam.height, "render_pixels", f"{where}'s {cam.width}x{cam.height} simulated camera")
     if not 0 < spec.settle_max_s <= MAX_SETTLE_S or not 1 <= spec.solver_iterations <= MAX_SOLVER_ITERATIONS:
         fail(f"settle_max_s must be in (0, {MAX_SETTLE_S:g}] and solver_iterations in 1..{MAX_SOLVER_ITERATIONS}")
     if cam.mode not in ("fixed", "eye_in_hand"):
