@@ -326,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
         total_killed += result["killed"]
         total += result["total"]
         share = f"{result['share']:.1%}" if result["total"] else "-"
-        note = f", stopped after {args.time_limit:g} s" if result["stopped_after_s"] else ""
+        note = f", stopped after {result['stopped_after_s']:g} s" if result["stopped_after_s"] else ""
         print(f"\n== {name}: {result['killed']}/{result['total']} mutants killed ({share}); "
               f"{result['untested']} of {result['mutants_generated']} not tested{note}")
         for s in result["survivors"]:
