@@ -68,6 +68,15 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
              ["tests/test_mcap.py", "tests/test_input_limits.py"]),
 }
 
+#: tests a group's run leaves out, and why: they measure the process they run in, which mutmut's
+#: own (with its trampolines and coverage) is not
+DESELECT: dict[str, list[str]] = {
+    # the TorchScript worker's memory ceiling is set from the address space of the process that
+    # starts it: in mutmut's, oneDNN fails first ("could not create a primitive"); modelfile's concern
+    "imaging": ["tests/test_input_limits.py::test_a_torchscript_model_over_the_memory_ceiling_at_load_names_the_limit"],
+    "mcap": ["tests/test_input_limits.py::test_a_torchscript_model_over_the_memory_ceiling_at_load_names_the_limit"],
+}
+
 #: a name that stands for several groups
 ALIASES = {"modelfile": ["modelfile-pickle", "modelfile-torchscript"]}
 
@@ -126,7 +135,8 @@ def copy_tree(copy: Path, rev: str | None) -> None:
         shutil.copy2(REPO / name, target)
 
 
-def prepare(work: Path, modules: list[str], tests: list[str], rev: str | None, resume: bool) -> Path:
+def prepare(work: Path, modules: list[str], tests: list[str], rev: str | None, resume: bool,
+            deselect: list[str] = ()) -> Path:
     """A copy of the repository in ``work/repo`` configured for mutmut on ``modules``. With
     ``resume`` the files are refreshed but mutmut's folder (``mutants/``, its results) is kept."""
     copy = work / "repo"
@@ -144,9 +154,10 @@ def prepare(work: Path, modules: list[str], tests: list[str], rev: str | None, r
     config = {
         "source_paths": ["graspaudit"],
         "only_mutate": modules,
-        "also_copy": ["fixtures", "plugins", "docs", "README.md"],
+        # everything the tests may read (fixtures, scripts they import, the example workflow, ...)
+        "also_copy": sorted(p.name for p in copy.iterdir() if p.name not in ("graspaudit", "mutants", "shared")),
         "pytest_add_cli_args_test_selection": tests,
-        "pytest_add_cli_args": ["-p", "no:cacheprovider", "-x", "-q"],
+        "pytest_add_cli_args": ["-p", "no:cacheprovider", "-x", "-q", *[f"--deselect={d}" for d in deselect]],
         "mutate_only_covered_lines": True,
         # the tests fork (the gate's isolated checks, the TorchScript worker): mutmut's plain fork
         # runner reaps those children as if they were its mutants and stops (KeyError); its fork
@@ -198,7 +209,7 @@ def measure(name: str, args: argparse.Namespace) -> dict:
     """Run one group; its counts and survivors."""
     modules, tests = GROUPS[name][0], group_tests(name)
     start = time.monotonic()
-    copy = prepare(args.work / name, modules, tests, args.rev, args.resume)
+    copy = prepare(args.work / name, modules, tests, args.rev, args.resume, DESELECT.get(name, []))
     statuses, stopped = run(copy, args.max_children, args.mutants, args.time_limit)
     # a resumed run keeps earlier results: count the mutants asked for this time
     statuses = {k: v for k, v in statuses.items() if selected(k, args.mutants)}
@@ -209,7 +220,7 @@ def measure(name: str, args: argparse.Namespace) -> dict:
         by_status[status] = by_status.get(status, 0) + 1
     survivors = [{"mutant": k, "status": v, "diff": show(copy, k)}
                  for k, v in sorted(counted.items()) if v not in KILLED]
-    return {"modules": modules, "tests": tests, "killed": killed, "total": len(counted),
+    return {"modules": modules, "tests": tests, "deselected": DESELECT.get(name, []), "killed": killed, "total": len(counted),
             "share": round(killed / len(counted), 4) if counted else None, "mutants_generated": len(statuses),
             "untested": sum(v in UNTESTED for v in statuses.values()), "by_status": by_status,
             "stopped_after_s": args.time_limit if stopped else None, "selection": args.mutants,
