@@ -925,6 +925,7 @@ class Outcome:
     hung: bool = False
     marker: bool = False
     exception: str | None = None
+    crashed: str | None = None  #: the case's process died without an outcome (a signal, an exit)
 
     @property
     def error_lines(self) -> list[str]:
@@ -947,9 +948,80 @@ def _on_alarm(signum, frame):  # noqa: ARG001
     raise CaseHung()
 
 
+#: seconds past its deadline a case's process may take before it is killed: a hang inside C code
+#: (a renderer, a decoder) never returns to Python, where the deadline's alarm is raised
+KILL_GRACE_S = 5.0
+
+
 def run_argv(argv: list[str], marker: Path, workdir: Path, deadline_s: float = DEADLINE_S,
-             memory_bytes: int | None = CASE_MEMORY_BYTES, env: dict[str, str] | None = None) -> Outcome:
-    """Run ``graspaudit ARGV`` in-process (cwd ``workdir``) and record what it did."""
+             memory_bytes: int | None = CASE_MEMORY_BYTES, env: dict[str, str] | None = None,
+             isolate: bool = True) -> Outcome:
+    """Run ``graspaudit ARGV`` (cwd ``workdir``) and record what it did: in a forked child of this
+    process (``isolate``, where it can fork), killed ``KILL_GRACE_S`` after its deadline if it has
+    not answered, so that a hang in native code is counted as a hang instead of stalling the run
+    and a native crash is counted as a crash; else in this process."""
+    if isolate and hasattr(os, "fork"):
+        return _run_forked(argv, marker, workdir, deadline_s, memory_bytes, env)
+    return _run_inline(argv, marker, workdir, deadline_s, memory_bytes, env)
+
+
+def _run_forked(argv: list[str], marker: Path, workdir: Path, deadline_s: float, memory_bytes: int | None,
+                env: dict[str, str] | None) -> Outcome:
+    import pickle
+    import select
+    import time
+
+    marker.unlink(missing_ok=True)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    read_fd, write_fd = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: run the case, send its outcome, never return into the caller
+        try:
+            import faulthandler
+
+            faulthandler.disable()  # a crash is counted by its signal; the dump would go to the caller's stderr
+            os.close(read_fd)
+            data = pickle.dumps(_run_inline(argv, marker, workdir, deadline_s, memory_bytes, env))
+            view = memoryview(data)
+            while view:
+                view = view[os.write(write_fd, view):]
+        finally:
+            os._exit(0)
+    os.close(write_fd)
+    chunks: list[bytes] = []
+    ends = time.monotonic() + deadline_s + KILL_GRACE_S
+    killed = False
+    try:
+        while True:
+            left = ends - time.monotonic()
+            if left <= 0:
+                os.kill(pid, signal.SIGKILL)
+                killed = True
+                break
+            if not select.select([read_fd], [], [], left)[0]:
+                continue
+            chunk = os.read(read_fd, 1 << 20)
+            if not chunk:
+                break
+            chunks.append(chunk)
+    finally:
+        os.close(read_fd)
+        _pid, status = os.waitpid(pid, 0)
+    if killed:
+        return Outcome(None, "", "", hung=True, marker=marker.exists())
+    try:
+        outcome = pickle.loads(b"".join(chunks))
+    except Exception:  # noqa: BLE001 - nothing (or half) came back: the child died
+        why = (f"killed by {signal.Signals(os.WTERMSIG(status)).name}" if os.WIFSIGNALED(status)
+               else f"exited with status {os.WEXITSTATUS(status)}")
+        return Outcome(None, "", "", marker=marker.exists(), crashed=why)
+    outcome.marker = outcome.marker or marker.exists()
+    return outcome
+
+
+def _run_inline(argv: list[str], marker: Path, workdir: Path, deadline_s: float, memory_bytes: int | None,
+                env: dict[str, str] | None) -> Outcome:
     from typer.testing import CliRunner
 
     marker.unlink(missing_ok=True)
@@ -1024,6 +1096,8 @@ def violations(outcome: Outcome, allowed: frozenset[int]) -> list[str]:
     bad = []
     if outcome.hung:
         bad.append("hung")
+    if outcome.crashed:
+        bad.append(f"crashed ({outcome.crashed})")
     if outcome.marker:
         bad.append("marker created")
     if outcome.traceback:

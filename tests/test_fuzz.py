@@ -109,6 +109,12 @@ BAD_SCENE_SPECS = {
     "seed-negative": b'seed = -9223372036854775808\n',
     "hands-a-number": b'hands = nan\n',
     "triggers-a-number": b'triggers = 9223372036854775807\n',
+    # found by the long run: a degenerate projection kept pybullet's renderer busy past any deadline
+    "camera-fy-2^63": b'seed = 0\nobjects = 8\n[camera]\nwidth = 224\nheight = 224\nfx = 300.0\nfy = 9223372036854775807\n',
+    "camera-fx-tiny": b'seed = 0\n[camera]\nwidth = 224\nheight = 224\nfx = 0.001\n',
+    "camera-centre-outside": b'seed = 0\n[camera]\nwidth = 224\nheight = 224\ncx = -1e9\n',
+    "camera-near-zero": b'seed = 0\n[camera]\nnear_m = 0.0\n',
+    "camera-far-before-near": b'seed = 0\n[camera]\nnear_m = 2.0\nfar_m = 1.0\n',
 }
 
 
@@ -144,6 +150,7 @@ def test_the_judge_flags_each_broken_promise():
         "native stderr": fh.Outcome(3, "", "", ["graspaudit: error: a"], ["libpng error: bad"]),
         "traceback": fh.Outcome(0, "Traceback (most recent call last):\n", "", [], traceback=True),
         "hung": fh.Outcome(None, "", "", hung=True),
+        "crashed": fh.Outcome(None, "", "", crashed="killed by SIGSEGV"),
         "marker created": fh.Outcome(4, "", "", ["graspaudit: error: refused"], marker=True),
     }
     for expected, outcome in cases.items():
@@ -161,3 +168,36 @@ def test_a_hang_is_cut_at_the_deadline(tmp_path, monkeypatch):
     outcome = fh.run_argv(["inspect", str(fh.DEMO_MODEL)], tmp_path / "M", tmp_path, deadline_s=0.5)
     assert outcome.hung and outcome.exit_code is None
     assert time.monotonic() - started < 10
+
+
+def test_a_hang_in_native_code_is_killed_and_counted_as_a_hang(tmp_path, monkeypatch):
+    """A case stuck where the deadline's alarm cannot reach it (as in a C renderer that never
+    returns to Python; here the alarm is blocked) is killed after the grace and counted as hung,
+    instead of stalling the whole run."""
+    import signal
+    import time
+
+    import graspaudit.inspection
+
+    def stuck(*_a, **_k):
+        signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGALRM])
+        time.sleep(120)
+
+    monkeypatch.setattr(graspaudit.inspection, "inspect_model_file", stuck)
+    started = time.monotonic()
+    outcome = fh.run_argv(["inspect", str(fh.DEMO_MODEL)], tmp_path / "M", tmp_path, deadline_s=0.5)
+    assert outcome.hung and outcome.exit_code is None and "hung" in fh.violations(outcome, frozenset({0}))
+    assert time.monotonic() - started < 0.5 + fh.KILL_GRACE_S + 5
+
+
+def test_a_native_crash_is_counted_as_a_crash(tmp_path, monkeypatch):
+    import os
+    import signal
+
+    import graspaudit.inspection
+
+    monkeypatch.setattr(graspaudit.inspection, "inspect_model_file", lambda *a, **k: os.kill(os.getpid(),
+                                                                                            signal.SIGSEGV))
+    outcome = fh.run_argv(["inspect", str(fh.DEMO_MODEL)], tmp_path / "M", tmp_path, deadline_s=5)
+    assert outcome.crashed == "killed by SIGSEGV" and outcome.exit_code is None
+    assert any(v.startswith("crashed") for v in fh.violations(outcome, frozenset({0})))

@@ -43,6 +43,10 @@ from graspaudit.sim.trigger import TRIGGER_PLACEMENTS, TriggerSpec
 
 LAYOUTS = ("single", "scattered", "pile", "packed")
 MAX_OBJECTS = 80
+#: a focal length per pixel of the image's side: 0.05 to 50 is a field of view of about 170 to 1
+#: degrees (a degenerate projection, e.g. fy = 2^63, keeps pybullet's CPU renderer busy for ever)
+MIN_FOCAL_PER_SIDE, MAX_FOCAL_PER_SIDE = 0.05, 50.0
+MIN_NEAR_M, MAX_FAR_M = 0.001, 100.0  #: the camera's clipping planes
 MAX_CAMERA_SIDE_PX = 4096  #: the simulated camera renders on the CPU: larger frames take minutes
 MAX_SETTLE_S = 60.0
 MAX_SOLVER_ITERATIONS = 1000
@@ -150,6 +154,17 @@ def validate(spec: SceneSpec, where: str = "scene spec") -> None:
         fail(f"region_m must be in (0, {MAX_REGION_M:g}] m (the table), not {spec.region_m}")
     if max(cam.width, cam.height) > MAX_CAMERA_SIDE_PX:
         fail(f"camera width/height must be at most {MAX_CAMERA_SIDE_PX} px, not {cam.width}x{cam.height}")
+    for name, focal, side, what in (("fx", cam.fx, cam.width, "width"), ("fy", cam.fy, cam.height, "height")):
+        if not MIN_FOCAL_PER_SIDE * side <= focal <= MAX_FOCAL_PER_SIDE * side:
+            fail(f"camera {name} must be {MIN_FOCAL_PER_SIDE:g} to {MAX_FOCAL_PER_SIDE:g} times its {what} "
+                 f"({MIN_FOCAL_PER_SIDE * side:g} to {MAX_FOCAL_PER_SIDE * side:g} px: a field of view of about "
+                 f"1 to 170 degrees), not {focal:g}")
+    for name, centre, side in (("cx", cam.cx, cam.width), ("cy", cam.cy, cam.height)):
+        if centre is not None and not 0 <= centre <= side:
+            fail(f"camera {name} must lie inside the image (0 to {side} px), not {centre:g}")
+    if not MIN_NEAR_M <= cam.near_m < cam.far_m <= MAX_FAR_M:
+        fail(f"camera near_m and far_m must satisfy {MIN_NEAR_M:g} <= near_m < far_m <= {MAX_FAR_M:g} m, "
+             f"not {cam.near_m:g} and {cam.far_m:g}")
     check_limit(cam.width * cam.height, "render_pixels", f"{where}'s {cam.width}x{cam.height} simulated camera")
     if not 0 < spec.settle_max_s <= MAX_SETTLE_S or not 1 <= spec.solver_iterations <= MAX_SOLVER_ITERATIONS:
         fail(f"settle_max_s must be in (0, {MAX_SETTLE_S:g}] and solver_iterations in 1..{MAX_SOLVER_ITERATIONS}")
