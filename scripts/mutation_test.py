@@ -255,6 +255,9 @@ def retest(name: str, args: argparse.Namespace, summary: dict) -> dict:
     now = []
     untested = [{"mutant": m, "status": "not checked", "diff": show(copy, m)} for m in result.get("untested_mutants", [])]
     for survivor in result["survivors"] + untested:
+        if not selected(survivor["mutant"], args.mutants):  # --mutants: only these are re-run
+            now.append({**survivor, "retest": "not re-run"})
+            continue
         start = time.monotonic()
         try:
             rc = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-x", "-q", *tests],
@@ -269,6 +272,7 @@ def retest(name: str, args: argparse.Namespace, summary: dict) -> dict:
     # not kill stays untested (the run's other tests might have killed it)
     killed_now = sum(s["retest"] in KILLED for s in now)
     reached = sum(s["retest"] in KILLED for s in now if s["status"] == "not checked")
+    # survivors --mutants left out stay as they were
     tests_commit = git("rev-parse", args.rev or "HEAD").strip()
     total = result["total"] + reached
     return {**result, "killed": result["killed"] + killed_now, "total": total,
