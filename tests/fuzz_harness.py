@@ -965,12 +965,41 @@ def run_argv(argv: list[str], marker: Path, workdir: Path, deadline_s: float = D
     return _run_inline(argv, marker, workdir, deadline_s, memory_bytes, env)
 
 
+#: what the commands import when they first run: imported once here, before the first fork, so
+#: that each case's child does not import them again (imports in a child die with it)
+PRELOAD = ("graspaudit.cli.scan_commands", "graspaudit.scan.pipeline", "graspaudit.gate.runner",
+           "graspaudit.gate.audits", "graspaudit.inspection", "graspaudit.modelfile", "graspaudit.predict",
+           "graspaudit.scenarios.runner", "graspaudit.scenarios.spec", "graspaudit.sim.scene",
+           "graspaudit.sim.spec", "graspaudit.sources.mcap", "graspaudit.scenes", "graspaudit.reporting.writers",
+           "graspaudit.reporting.console", "graspaudit.qfaap.policies", "graspaudit.qfaap.aqp", "graspaudit.plugins")
+_preloaded = False
+
+
+def _preload() -> None:
+    global _preloaded
+    if _preloaded:
+        return
+    import importlib
+
+    for name in PRELOAD:
+        try:
+            importlib.import_module(name)
+        except ImportError:  # a module that moved: the child imports whatever it needs
+            pass
+    from graspaudit.plugins import get_registry
+
+    get_registry()
+    app()
+    _preloaded = True
+
+
 def _run_forked(argv: list[str], marker: Path, workdir: Path, deadline_s: float, memory_bytes: int | None,
                 env: dict[str, str] | None) -> Outcome:
     import pickle
     import select
     import time
 
+    _preload()
     marker.unlink(missing_ok=True)
     sys.stdout.flush()
     sys.stderr.flush()
