@@ -235,6 +235,7 @@ def retest(name: str, args: argparse.Namespace, summary: dict) -> dict:
     mutant survived them, and the copy keeps them as they were."""
     result = summary["groups"][name]
     copy = Path(result["copy"])
+    tests_commit = git("rev-parse", args.rev or "HEAD").strip()  # the gap tests taken now
     fresh = args.work / name / "retest"
     if fresh.exists():
         shutil.rmtree(fresh)
@@ -273,7 +274,6 @@ def retest(name: str, args: argparse.Namespace, summary: dict) -> dict:
     killed_now = sum(s["retest"] in KILLED for s in now)
     reached = sum(s["retest"] in KILLED for s in now if s["status"] == "not checked")
     # survivors --mutants left out stay as they were
-    tests_commit = git("rev-parse", args.rev or "HEAD").strip()
     total = result["total"] + reached
     return {**result, "killed": result["killed"] + killed_now, "total": total,
             "share": round((result["killed"] + killed_now) / total, 4) if total else None,
