@@ -229,8 +229,11 @@ def build(out_dir: Path, marker: Path) -> list[HostileCase]:
                              says="model_memory_bytes"))
     constants = edit_entries(clean, out_dir / "ts-constants-os-system.pt", {"constants.pkl": os_system_pickle(marker)})
     cases.append(HostileCase("ts-constants-os-system", ["inspect", str(constants)], 4, says="os.system"))
+    # a second entry under the name of one the archive has (torch mangles names by what the process
+    # scripted before, so the name is taken from this archive, never assumed)
+    first_code = sorted(name for name in archive_code(clean) if name.startswith("code/"))[0]
     duplicate = edit_entries(clean, out_dir / "ts-duplicate-code-entry.pt", {}, extra=[(
-        "code/__torch__/torch/nn/modules/conv.py", b"class Conv2d(Module):\n  pass\n")])
+        first_code, b"class Conv2d(Module):\n  pass\n")])
     cases.append(HostileCase("ts-duplicate-code-entry", ["inspect", str(duplicate)], 3, says="share a name"))
     bomb = lying_size(clean, out_dir / "ts-code-declares-600MB.pt", ".py", 600 << 20)
     cases.append(HostileCase("ts-code-declares-600MB", ["inspect", str(bomb)], 3, bomb=True, says="zip_entry_bytes"))
