@@ -1115,6 +1115,9 @@ def _vm_size() -> int:
 def run_case(case: Case, workdir: Path, marker: Path, deadline_s: float = DEADLINE_S,
              memory_bytes: int | None = CASE_MEMORY_BYTES) -> Outcome:
     """Write ``case``'s bytes into ``workdir`` and run its seed's command on them."""
+    for stale in workdir.glob("input*"):  # an earlier case's file must not be read beside this one (a sidecar)
+        if stale.is_file():
+            stale.unlink()
     path = workdir / f"input{case.seed.suffix}"
     path.write_bytes(case.data)
     return run_argv(case.seed.argv(path, workdir), marker, workdir, deadline_s, memory_bytes)

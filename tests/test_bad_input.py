@@ -253,3 +253,49 @@ def test_prepare_rejects_rgba(peer_grasp_model):
     rgba = np.zeros((224, 224, 4), dtype=np.uint8)
     with pytest.raises(BadInputError, match=r"H×W×3"):
         peer_grasp_model.prepare(rgba, _depth())
+
+
+SIDECARS = {  # found by the long fuzz run: arch_kwargs -> inf exited 70
+    "arch-kwargs-a-number": ('{"architecture": "ggcnn", "arch_kwargs": Infinity}', "arch_kwargs must be a JSON object"),
+    "not-an-object": ("[1, 2]", "is not a JSON object"),
+    "architecture-a-number": ('{"architecture": 7}', "architecture must be a name"),
+    "contract-a-number": ('{"architecture": "ggcnn", "contract": 5}', "the contract must be a JSON object"),
+    "kwarg-a-table": ('{"architecture": "ggcnn", "arch_kwargs": {"input_channels": {"a": 1}}}',
+                      "arch_kwargs.input_channels must be"),
+    "kwarg-nan": ('{"architecture": "ggcnn", "arch_kwargs": {"input_channels": NaN}}', "arch_kwargs.input_channels"),
+}
+
+
+@pytest.mark.parametrize("name", list(SIDECARS))
+def test_a_sidecar_of_the_wrong_shape_is_one_line_exit_3(tmp_path, name):
+    torch.manual_seed(0)
+    from graspaudit.models.architectures.ggcnn import GGCNN
+
+    weights = tmp_path / "w.pth"
+    torch.save(GGCNN(input_channels=4).state_dict(), weights)
+    text, says = SIDECARS[name]
+    sidecar = tmp_path / "w.json"
+    sidecar.write_text(text)
+    for command in (["inspect", str(weights), "--sidecar", str(sidecar)],
+                    ["predict", str(weights), "--sidecar", str(sidecar)]):
+        result = CliRunner().invoke(build_app(), command)
+        lines = [line for line in result.stderr.splitlines() if line.strip()]
+        assert result.exit_code == ExitCode.BAD_INPUT, (command, result.output)
+        assert len(lines) == 1 and says in lines[0] and "Traceback" not in result.output, lines
+
+
+def test_a_sidecar_with_every_kind_of_plain_value_still_loads(tmp_path):
+    from graspaudit.models.architectures.grconvnet import GRConvNet
+
+    torch.manual_seed(0)
+    weights = tmp_path / "g.pth"
+    torch.save(GRConvNet(input_channels=4, channel_size=8).state_dict(), weights)
+    sidecar = tmp_path / "g.json"
+    sidecar.write_text('{"architecture": "grconvnet", "arch_kwargs": {"channel_size": 8, "dropout": false, '
+                       '"prob": 0.0}, "contract": {"input_size": [48, 48]}}')
+    result = CliRunner().invoke(build_app(), ["inspect", str(weights), "--sidecar", str(sidecar), "--json"])
+    assert result.exit_code == ExitCode.OK, result.output
+    from graspaudit.models.registry import LoadOptions
+
+    model = load_model(weights, LoadOptions(sidecar=sidecar))
+    assert model.architecture == "grconvnet" and model.arch_kwargs["dropout"] is False

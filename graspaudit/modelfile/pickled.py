@@ -7,6 +7,7 @@ one a file is follows from what it holds, never from its name.
 from __future__ import annotations
 
 import json
+import math
 import zipfile
 from collections import OrderedDict
 from pathlib import Path
@@ -14,7 +15,7 @@ from typing import Any, Mapping
 
 import torch
 
-from graspaudit.contract import InputContract, modality_of
+from graspaudit.contract import InputContract, contract_data, modality_of
 from graspaudit.errors import BadInputError, ModelFormatError
 from graspaudit.modelfile.safepickle import TRUST_HINT, ModuleRecord
 from graspaudit.modelfile.torchpickle import PickleContents, is_legacy_pickle, load_torch_pickle, zip_data_pkl
@@ -160,10 +161,7 @@ def _arch_from_options(path: Path, options: LoadOptions) -> tuple[str, dict[str,
                 sidecar = json.loads(Path(candidate).read_text())
             except (OSError, json.JSONDecodeError) as exc:
                 raise BadInputError(f"sidecar {candidate} is not valid JSON ({exc})") from None
-            unknown = set(sidecar) - {"architecture", "arch_kwargs", "contract"}
-            if unknown:
-                raise BadInputError(f"sidecar {candidate} has unknown key(s) {', '.join(sorted(unknown))}",
-                                    hint="a sidecar holds architecture, arch_kwargs and contract")
+            sidecar = _checked_sidecar(sidecar, f"sidecar {candidate}")
         elif options.sidecar:
             raise BadInputError(f"sidecar {candidate} does not exist")
     arch = options.architecture or sidecar.get("architecture")
@@ -172,6 +170,36 @@ def _arch_from_options(path: Path, options: LoadOptions) -> tuple[str, dict[str,
                             hint=f"pass --arch NAME (see 'graspaudit models') or write {path.name}.json "
                                  "with an 'architecture' key")
     return str(arch), sidecar
+
+
+def _checked_sidecar(sidecar: Any, where: str) -> dict[str, Any]:
+    """A sidecar's JSON as the loader uses it, its types checked (it comes with the model file)."""
+    hint = "a sidecar is a JSON object with architecture (a name), arch_kwargs (an object) and contract (an object)"
+    if not isinstance(sidecar, dict):
+        raise BadInputError(f"{where} is not a JSON object", hint=hint)
+    unknown = set(sidecar) - {"architecture", "arch_kwargs", "contract"}
+    if unknown:
+        raise BadInputError(f"{where} has unknown key(s) {', '.join(sorted(map(str, unknown)))[:200]}", hint=hint)
+    arch = sidecar.get("architecture")
+    if arch is not None and not isinstance(arch, str):
+        raise BadInputError(f"{where}: architecture must be a name, not {type(arch).__name__}", hint=hint)
+    kwargs = sidecar.get("arch_kwargs", {})
+    if kwargs is None:
+        kwargs = {}
+    if not isinstance(kwargs, dict):
+        raise BadInputError(f"{where}: arch_kwargs must be a JSON object, not {type(kwargs).__name__}", hint=hint)
+    for key, value in kwargs.items():
+        if not _plain_value(value) and not (isinstance(value, list) and len(value) <= 64
+                                            and all(_plain_value(v) for v in value)):
+            raise BadInputError(f"{where}: arch_kwargs.{str(key)[:60]} must be a finite number, a string, true, "
+                                f"false, null or a short list of them, not {type(value).__name__} {str(value)[:40]}",
+                                hint=hint)
+    return {**sidecar, "arch_kwargs": dict(kwargs),
+            "contract": contract_data(sidecar.get("contract"), f"{where}'s contract")}
+
+
+def _plain_value(value: Any) -> bool:
+    return value is None or isinstance(value, (bool, int, str)) or (isinstance(value, float) and math.isfinite(value))
 
 
 def _default_contract(arch: Architecture, kwargs: Mapping[str, Any], options: LoadOptions) -> InputContract:
