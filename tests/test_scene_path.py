@@ -278,3 +278,21 @@ def test_inject_and_qfaap_fit_read_a_plugins_scene_source(frames, tmp_path, monk
     assert fit.exit_code == ExitCode.OK, fit.output
     summary = json.loads(fit.stdout)
     assert (summary["train_images"], summary["test_images"]) == (4, 1) and summary["settings"]["data"] == "memory"
+
+
+def test_the_gate_reads_a_plugins_scene_source_from_its_flag_and_its_policy(frames, tmp_path):
+    """A gate policy's ``data`` (and ``--data``) take what ``scan --data`` takes: NAME:PATH of a
+    registered source reaches the backdoor scan; one nothing reads is one line, exit 3, before
+    any check runs."""
+    policy = tmp_path / "graspaudit.toml"
+    policy.write_text('checks = ["file_safety", "backdoor_scan"]\nbudget = "quick"\ndata = "memory:hands"\n')
+    with plugin_registered(memory_plugin({"hands": frames}, []), "memory_scenes"):
+        result = run_cli(["gate", str(DEMO), "--policy", str(policy), "--json"])
+        flag = run_cli(["gate", str(DEMO), "--policy", str(policy), "--data", "nosuch:x", "--json"])
+    report = json.loads(result.stdout)
+    scenes = next(c for c in report["checks"] if c["check"] == "scan.scenes")
+    assert report["inputs"]["data"] == "memory:hands" and scenes["metrics"]["scenes"] == 5
+    assert scenes["metrics"]["scenes_sha256"] == _hash_of(frames)
+    assert result.exit_code == ExitCode.OK, result.output  # the demo model is clean
+    lines = [line for line in flag.stderr.splitlines() if line.strip()]
+    assert flag.exit_code == ExitCode.BAD_INPUT and len(lines) == 1 and "nosuch:x" in lines[0], flag.output

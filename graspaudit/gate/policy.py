@@ -65,7 +65,7 @@ class Policy:
     warn_only: bool = False
     seed: int = 0
     budget: str = "standard"
-    data: Path | None = None
+    data: Path | str | None = None  #: a path, or a scene source's name or NAME:PATH
     limits: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
     waivers: tuple[Waiver, ...] = ()
     max_waiver_days: int = MAX_WAIVER_DAYS
@@ -85,7 +85,7 @@ class Policy:
         if "warn_only" in given:
             checked["warn_only"] = bool(given["warn_only"])
         if "data" in given:
-            checked["data"] = _existing(Path(given["data"]), "--data", where)
+            checked["data"] = _source(str(given["data"]), None, "--data", where)
         return replace(self, **checked, overridden=tuple(sorted(set(self.overridden) | set(checked))))
 
     def to_dict(self) -> dict[str, Any]:
@@ -166,7 +166,7 @@ def _build(table: dict[str, Any], path: Path, prefix: str, registry: Any, today:
     if "data" in table:
         if not isinstance(table["data"], str) or not table["data"]:
             raise BadInputError(f"{where}: {prefix}data must be a path (a string), not {table['data']!r}")
-        values["data"] = _existing(path.parent / table["data"], prefix + "data", where)
+        values["data"] = _source(table["data"], path.parent, prefix + "data", where)
     run = set(checks) | set(values.get("optional_checks", ()))
     if "limits" in table:
         values["limits"] = _limits(table["limits"], run, prefix + "limits", where, registry)
@@ -232,10 +232,22 @@ def _number(value: Any, key: str, where: str) -> float:
     return value
 
 
-def _existing(path: Path, key: str, where: str) -> Path:
-    if not path.exists():
-        raise BadInputError(f"{where}: {key} {path} does not exist", hint="check the path to the reference scenes")
-    return path
+def _source(text: str, base: Path | None, key: str, where: str) -> Path | str:
+    """The reference scenes a policy names: an existing file or folder (relative to the policy's
+    folder), else any scene source ``graspaudit scan --data`` reads (``NAME:PATH``, a source's
+    name, a bundled spec), checked now so that a misspelt one fails before any check runs."""
+    from graspaudit.scenes import resolve_source
+
+    path = Path(text) if base is None else base / text
+    if path.exists():
+        return path
+    try:
+        resolve_source(text, where=key)
+    except BadInputError:
+        raise BadInputError(f"{where}: {key} {path} does not exist and is no scene source graspaudit reads",
+                            hint="give a path to the reference scenes, NAME:PATH of a scene source, or a "
+                                 "bundled spec (docs/scenes.md)") from None
+    return text
 
 
 def _limits(value: Any, run: set[str], key: str, where: str, registry: Any) -> dict[str, dict[str, float]]:
