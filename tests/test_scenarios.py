@@ -212,6 +212,9 @@ BAD = [
     ('[[conditions]]\npolicy = "original"\nmetric = "nd_acc"\nwithin = 0.1', "needs relative_to", True),
     ('[[conditions]]\npolicy = "original"\nmetric = "nd_acc"', "sets no bound", True),
     ('seed = ', "does not parse", False),
+    # found by the long fuzz run (exit 70): a number where the scene's hands or triggers are lists
+    ('[scene]\nhands = -inf', "scene.hands must be a list of tables", True),
+    ('[scene]\ntriggers = 3', "scene.triggers must be a list of tables", True),
 ]
 
 

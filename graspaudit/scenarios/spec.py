@@ -340,7 +340,12 @@ def _scene(check: _Checker, value: Any, base: Path) -> tuple[dict[str, Any], Pat
         if "camera" in scene and isinstance(scene["camera"], Mapping):
             scene["camera"] = {**merged["camera"], **scene["camera"]}
         scene = {**merged, **scene}
-    for i, trig in enumerate(scene.get("triggers", []) or []):
+    triggers = scene.get("triggers")
+    if triggers is not None and not isinstance(triggers, list):
+        check.fail(f"scene.triggers must be a list of tables ([[scene.triggers]]), not {_kind(triggers)}")
+    if scene.get("hands") is not None and not isinstance(scene["hands"], list):
+        check.fail(f"scene.hands must be a list of tables ([[scene.hands]]), not {_kind(scene['hands'])}")
+    for i, trig in enumerate(triggers or []):
         if isinstance(trig, Mapping) and trig.get("semba"):
             clash = sorted(set(trig) & set(SEMBA_SET))
             if clash:
@@ -410,11 +415,14 @@ def placeholder_spec(scene: Mapping[str, Any], where: str, setting: str = ALL, s
     from graspaudit.sim.spec import spec_from_dict
 
     data = copy.deepcopy(dict(scene))
-    for hand in data.get("hands", []) or []:
+    hands = data.get("hands")
+    for hand in hands if isinstance(hands, list) else []:  # anything else: spec_from_dict names it
         if isinstance(hand, dict) and hand.get("target") == "best":
             hand["target"] = "highest"
-    data["triggers"] = [{k: v for k, v in t.items() if k != "semba"} if isinstance(t, dict) else t
-                        for t in data.get("triggers", []) or []]
+    triggers = data.get("triggers")
+    if isinstance(triggers, list):
+        data["triggers"] = [{k: v for k, v in t.items() if k != "semba"} if isinstance(t, dict) else t
+                            for t in triggers]
     label = "" if setting == ALL else f" (setting {setting!r})"
     try:
         return spec_from_dict({**data, "seed": seed}, where=f"{where}{label} scene")
