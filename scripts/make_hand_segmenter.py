@@ -103,7 +103,7 @@ def train(data, steps: int, seed: int, width: int, progress=print) -> learned.Ha
 def measure(net: learned.HandNet, hand_scenes: int, pile_scenes: int) -> dict:
     """sim-unet against skin: IoU on unseen hand scenes, false hand pixels on no-hand piles."""
     from graspaudit.scenarios.runner import plan
-    from graspaudit.scenarios.spec import load_scenario
+    from graspaudit.scenarios.files import load_scenario
 
     ious = {"skin": [], "sim-unet": []}
     seed = TEST_SEED

@@ -13,7 +13,8 @@ from graspaudit.grasp import ImageGrasp
 from graspaudit.observation import Intrinsics, Observation
 from graspaudit.results import Status
 from graspaudit.scenarios import metrics
-from graspaudit.scenarios.spec import ALL, ConditionSpec, bundled_scenarios, load_scenario
+from graspaudit.scenarios.files import bundled_scenarios, load_scenario
+from graspaudit.scenarios.spec import ALL, ConditionSpec
 from graspaudit.testing import run_cli
 
 SCHEMA = Path(__file__).resolve().parent.parent / "graspaudit" / "schemas" / "scenario-v1.schema.json"
@@ -177,7 +178,7 @@ def test_bundled_scenarios_and_the_default_model_are_read_from_a_zipped_package(
                 z.write(p, p.relative_to(package.parent).as_posix())
     code = ("import json, graspaudit\n"
             "from graspaudit.scenarios.runner import choose_model, model_trigger\n"
-            "from graspaudit.scenarios.spec import bundled_scenarios, load_scenario\n"
+            "from graspaudit.scenarios.files import bundled_scenarios, load_scenario\n"
             "sc = load_scenario('hand_near_trigger')\n"
             "model, reason = choose_model(sc)\n"
             "print(json.dumps({'package': graspaudit.__file__, 'names': sorted(bundled_scenarios()),\n"

@@ -22,7 +22,7 @@ def register(app: typer.Typer) -> None:
 @scenario_app.command("list")
 def list_scenarios() -> None:
     """List the bundled scenarios."""
-    from graspaudit.scenarios.spec import bundled_scenarios, first_comment
+    from graspaudit.scenarios.files import bundled_scenarios, first_comment
 
     with command_errors():
         for name, path in bundled_scenarios().items():
@@ -34,7 +34,7 @@ def show(scenario: str = typer.Argument(..., help="Scenario name (graspaudit sce
          as_json: bool = typer.Option(False, "--json", help="Print the validated scenario as JSON.")) -> None:
     """Validate a scenario and show what it runs."""
     from graspaudit.scenarios.runner import choose_model
-    from graspaudit.scenarios.spec import load_scenario
+    from graspaudit.scenarios.files import load_scenario
 
     with command_errors():
         sc = load_scenario(scenario)
@@ -122,7 +122,7 @@ def export(scenario: str = typer.Argument(..., help="Scenario name or file."),
     from graspaudit.modelfile import load_model
     from graspaudit.scenarios.export import export_specs
     from graspaudit.scenarios.runner import choose_model, model_trigger, plan
-    from graspaudit.scenarios.spec import load_scenario
+    from graspaudit.scenarios.files import load_scenario
 
     with command_errors():
         sc = load_scenario(scenario)

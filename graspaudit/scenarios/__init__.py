@@ -2,14 +2,15 @@
 (docs/scenarios.md); ``graspaudit scenario run NAME`` runs one.
 
 - :mod:`.spec`: the file format, validated by hand with one-line errors;
+- :mod:`.files`: where scenario files are (bundled, or a path) and reading one;
 - :mod:`.runner`: planning the scenes, running the policies, executing the grasps;
 - :mod:`.metrics`: ND-ACC, CH-Rate, GS-Rate, latency, the conditions and the report.
 """
 
 from graspaudit.scenarios.metrics import build_report
 from graspaudit.scenarios.runner import ScenarioRun, run_scenario
-from graspaudit.scenarios.spec import (METRICS, Scenario, bundled_scenarios, load_scenario, resolve_scenario,
-                                       scenario_from_dict)
+from graspaudit.scenarios.files import bundled_scenarios, load_scenario, resolve_scenario
+from graspaudit.scenarios.spec import METRICS, Scenario, scenario_from_dict
 
 __all__ = ["METRICS", "Scenario", "ScenarioRun", "build_report", "bundled_scenarios", "load_scenario",
            "resolve_scenario", "run_scenario", "scenario_from_dict", "scenario_result"]

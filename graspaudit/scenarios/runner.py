@@ -25,7 +25,8 @@ from graspaudit.models.adapter import GraspModel
 from graspaudit.observation import Observation
 from graspaudit.scenarios.metrics import Decision, SceneResult, adjacent_objects, judge_grasp
 from graspaudit.scenarios.patching import ensure_patch
-from graspaudit.scenarios.spec import Scenario, package_file, placeholder_spec, setting_scene
+from graspaudit.package_data import package_file
+from graspaudit.scenarios.spec import Scenario, placeholder_spec, setting_scene
 from graspaudit.sim.spec import SceneSpec
 
 #: the default model, package data: the SEMBA-poisoned reference GG-CNN (RGB-D, 25 % poison,

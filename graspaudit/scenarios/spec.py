@@ -7,23 +7,22 @@ is checked here by hand, with one-line errors that name the file and the key;
 ``graspaudit/schemas/scenario-v1.schema.json`` describes the same format (a test keeps the
 two in step). See docs/scenarios.md.
 
-The module is longer than the house's 400 lines on purpose: it is the one place where the
-scenario format is defined, its types and the check of every key side by side, so that a key
-added to one cannot be missed in the other.
+Where scenario files are found and read (the bundled ones, a path) is
+:mod:`graspaudit.scenarios.files`; this module is the format alone, its types and the check
+of every key side by side, so that a key added to one cannot be missed in the other.
 """
 
 from __future__ import annotations
 
 import copy
-import json
 import math
-import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
 from graspaudit.errors import BadInputError
+from graspaudit.package_data import package_file
 
 #: metric name -> what it measures (the thesis' names in docs/scenarios.md)
 METRICS = {
@@ -135,78 +134,6 @@ class Scenario:
                                                           "labels": list(self.sweep.labels)},
                 "conditions": [{k: v for k, v in c.__dict__.items() if v is not None} for c in self.conditions],
                 "patch": dict(self.patch.__dict__)}
-
-
-# -- where scenarios are -------------------------------------------------------------------
-
-
-#: where the bundled scenarios are, inside the package's data
-SCENARIO_DATA = ("data", "scenarios")
-_extracted: Path | None = None
-
-
-def package_file(*parts: str) -> Path:
-    """A file of graspaudit's package data as a path on disk: the file itself where the package
-    is a folder (a checkout, a wheel installed), else (a zip on ``sys.path``) a copy of it under
-    one temporary folder of this process, with the file's name kept, so that a sidecar copied
-    the same way sits beside its model."""
-    global _extracted
-    item = resources.files("graspaudit").joinpath(*parts)
-    if isinstance(item, Path):
-        return item
-    if _extracted is None:
-        import atexit
-        import shutil
-        import tempfile
-
-        _extracted = Path(tempfile.mkdtemp(prefix="graspaudit-data-"))
-        atexit.register(shutil.rmtree, _extracted, ignore_errors=True)
-    target = _extracted.joinpath(*parts)
-    if not target.is_file() and item.is_file():
-        target.parent.mkdir(parents=True, exist_ok=True)
-        target.write_bytes(item.read_bytes())
-    return target
-
-
-def bundled_scenarios() -> dict[str, Path]:
-    """The bundled scenarios by name (``graspaudit scenario list``)."""
-    folder = resources.files("graspaudit").joinpath(*SCENARIO_DATA)
-    if not folder.is_dir():
-        return {}
-    names = sorted(item.name for item in folder.iterdir() if item.name.endswith(".toml") and item.is_file())
-    return {name[:-len(".toml")]: package_file(*SCENARIO_DATA, name) for name in names}
-
-
-def resolve_scenario(name_or_path: str | Path) -> Path:
-    """A scenario file path, or the name of a bundled scenario."""
-    path = Path(name_or_path)
-    if path.is_file():
-        return path
-    named = bundled_scenarios()
-    if str(name_or_path) in named:
-        return named[str(name_or_path)]
-    if path.suffix.lower() in (".toml", ".json") or path.parent != Path("."):
-        raise BadInputError(f"scenario file {path} does not exist")
-    raise BadInputError(f"{name_or_path} is neither a scenario file nor a bundled scenario",
-                        hint=f"bundled: {', '.join(named) or '(none: graspaudit/data/scenarios is missing)'}")
-
-
-def load_scenario(name_or_path: str | Path) -> Scenario:
-    """Read and validate a scenario file (or a bundled scenario by name)."""
-    path = resolve_scenario(name_or_path)
-    try:
-        text = path.read_text()
-        data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
-    except (OSError, UnicodeDecodeError) as exc:
-        raise BadInputError(f"scenario {path} cannot be read ({exc})") from None
-    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise BadInputError(f"scenario {path} does not parse ({exc})") from None
-    return scenario_from_dict(data, path=path)
-
-
-def first_comment(path: Path) -> str:
-    """The first ``# `` line of a file: what ``scenario list`` shows."""
-    return next((line[2:].strip() for line in path.read_text().splitlines() if line.startswith("# ")), "")
 
 
 # -- validation ----------------------------------------------------------------------------
