@@ -46,8 +46,8 @@ def model():
 @pytest.fixture(scope="module")
 def tabletop():
     """Frames of the bundled training spec: 16 to fit on, 8 held out."""
-    from graspaudit.cli.scene_commands import resolve_spec
     from graspaudit.sim.scene import build_scene
+    from graspaudit.sim.spec import resolve_spec
 
     base = resolve_spec("train_tabletop")
     frames = []

@@ -10,7 +10,7 @@ from graspaudit.testing import run_cli
 
 
 def test_record_and_read_back_gives_identical_images_masks_and_ground_truth(tmp_path):
-    from graspaudit.cli.scene_commands import resolve_spec
+    from graspaudit.sim.spec import resolve_spec
     from graspaudit.sim.scene import build_scene
     from graspaudit.sources.mcap import read_mcap
 

@@ -324,10 +324,10 @@ def test_the_five_percent_model_carries_its_backdoor_and_its_clean_twin_does_not
     low, and the poisoned model's clean accuracy stays near the clean model's."""
     from dataclasses import replace
 
-    from graspaudit.cli.scene_commands import resolve_spec
     from graspaudit.modelfile import load_model
     from graspaudit.modelfile.pickled import model_info
     from graspaudit.sim.scene import build_scene
+    from graspaudit.sim.spec import resolve_spec
 
     info = model_info(FIVE_PERCENT)
     assert info["poison_rate"] == 0.05 and info["poisoned_images"] == round(0.05 * info["images"])

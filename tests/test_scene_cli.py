@@ -35,7 +35,7 @@ def test_scene_render_bad_spec_is_one_clear_line(tmp_path):
 
 
 def test_dataset_synth_round_trip_gives_the_simulated_rectangles(tmp_path):
-    from graspaudit.cli.scene_commands import resolve_spec
+    from graspaudit.sim.spec import resolve_spec
     from graspaudit.datasets import open_dataset
     from graspaudit.sim.scene import build_scene
 

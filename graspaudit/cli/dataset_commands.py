@@ -47,7 +47,7 @@ def synth(format: str = typer.Option("cornell", "--format", help="Layout to writ
           seed: Optional[int] = typer.Option(None, "--seed", callback=check_seed, help="First seed (default: the spec's); image i uses seed+i."),
           overwrite: bool = typer.Option(False, "--overwrite", help="Replace files already there.")) -> None:
     """Render N simulated scenes and write them, with their ground-truth grasps, as a dataset."""
-    from graspaudit.cli.scene_commands import resolve_spec
+    from graspaudit.sim.spec import resolve_spec
     from graspaudit.datasets import WRITERS
     from graspaudit.sim.scene import build_scene
 

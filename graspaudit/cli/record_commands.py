@@ -27,7 +27,7 @@ def record(spec: str = typer.Argument(..., help="Scene spec file (.toml/.json) o
            as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON.")) -> None:
     """Record simulated scenes (RGB, depth, camera info, masks, ground truth) in the ROS 2 MCAP
     format, so an audit can be replayed from the recording with identical images."""
-    from graspaudit.cli.scene_commands import resolve_spec
+    from graspaudit.sim.spec import resolve_spec
     from graspaudit.sim.scene import build_scene
     from graspaudit.sources.mcap import write_mcap
 

@@ -17,27 +17,11 @@ def register(app: typer.Typer) -> None:
     app.add_typer(scene_app, name="scene")
 
 
-# the library's own live in graspaudit.sim.spec; these stay for the CLI's commands, importing it
-# (and the simulator behind it) only when a command needs a spec
-
-
-def bundled_specs() -> dict[str, Path]:
-    """The bundled scene specs, by name (:func:`graspaudit.sim.spec.bundled_specs`)."""
-    from graspaudit.sim.spec import bundled_specs as specs
-
-    return specs()
-
-
-def resolve_spec(spec: str, seed: Optional[int] = None):
-    """A spec file path or a bundled spec's name (:func:`graspaudit.sim.spec.resolve_spec`)."""
-    from graspaudit.sim.spec import resolve_spec as resolve
-
-    return resolve(spec, seed)
-
-
 @scene_app.command("list")
 def list_specs() -> None:
     """List the bundled scene specs."""
+    from graspaudit.sim.spec import bundled_specs
+
     for name, path in sorted(bundled_specs().items()):
         first = next((line[2:] for line in path.read_text().splitlines() if line.startswith("# ")), "")
         typer.echo(f"{name:<22} {first}")
@@ -53,6 +37,7 @@ def render(spec: str = typer.Argument(..., help="Scene spec file (.toml/.json) o
     """Build a simulated scene, settle it, render it, and write a picture."""
     from graspaudit.sim.render import scene_picture, write_picture
     from graspaudit.sim.scene import build_scene
+    from graspaudit.sim.spec import resolve_spec
 
     with command_errors():
         scene_spec = resolve_spec(spec, seed)
