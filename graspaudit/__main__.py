@@ -1,6 +1,10 @@
-"""``python -m graspaudit``: the command line (``graspaudit.testing`` builds its app from here too)."""
+"""``python -m graspaudit``: the command line (``graspaudit.testing`` builds its app from here too).
 
-from graspaudit.cli import build_app, main
+This module is the command line's own entry point, so it alone outside :mod:`graspaudit.cli`
+imports it; library code never does (tests/test_house.py).
+"""
+
+from .cli import build_app, main
 
 __all__ = ["build_app", "main"]
 

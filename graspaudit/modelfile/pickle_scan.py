@@ -10,6 +10,10 @@ really there. It also refuses ``BUILD`` on anything but a module record or an
 ``OrderedDict`` (the only two things torch pickles set state on), so a file cannot set
 attributes on graspaudit's own stand-ins. What it returns is the sorted list of globals the
 stream names, however they are spelt.
+
+It is one module of about 400 lines on purpose: the pass is one loop over the opcode table,
+and every opcode's shadow-stack effect and limit check sit beside each other, so an opcode
+cannot be handled in one place and forgotten in another.
 """
 
 from __future__ import annotations

@@ -9,6 +9,11 @@ trigger = the grasp is on the trigger lying on the hand where, in the same scene
 trigger, it was not on the hand; type 2 caused by the trigger = the grasp is on the trigger
 next to the hand and the executed grasp touches the hand. On recorded scenes the trigger is
 pasted into the images at random positions instead.
+
+The simulated settings build their pybullet scenes here, not through a scene source
+(:mod:`graspaudit.scenes`): a source yields observations, and this audit needs the live
+scene itself, twice per seed (with and without the trigger) and with the gripper executed in
+it. Recorded scenes (``--data``) do come through a scene source.
 """
 
 from __future__ import annotations
