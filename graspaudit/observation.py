@@ -63,8 +63,9 @@ class SceneSource:
     be indexed, so that a choice reads only the chosen frames). ``claims(path) -> bool``: whether
     it reads that existing file or folder, by its content where it can (None: it is reached by
     name only, ``NAME:PATH``). ``generates``: it makes scenes from ``spec["count"]`` and
-    ``spec["seed"]`` (scene i from seed + i) rather than reading frames. See
-    :mod:`graspaudit.scenes`."""
+    ``spec["seed"]`` (scene i from seed + i) rather than reading frames. ``options``: the keys
+    a user may add to the spec, as ``NAME:PATH?key=value&...`` or a command's flags (the MCAP
+    source's topics); their values reach ``open`` as text. See :mod:`graspaudit.scenes`."""
 
     name: str
     description: str
@@ -72,3 +73,4 @@ class SceneSource:
     plugin: str = "graspaudit"
     claims: Any = None
     generates: bool = False
+    options: tuple[str, ...] = ()

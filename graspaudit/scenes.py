@@ -7,7 +7,11 @@ the red team's injection get their scenes, through the scene sources plugins reg
 
 1. ``NAME:REST`` where NAME is a registered scene source (``sim:train_tabletop``,
    ``mcap:run.mcap``, ``dataset:cornell``, a plugin's ``NAME:...``): that source, REST its
-   ``path``; a bare ``NAME`` opens that source with no path;
+   ``path``; a bare ``NAME`` opens that source with no path. REST may end in
+   ``?key=value&...``: options the source declares (``SceneSource.options``; the MCAP
+   source's topics, ``mcap:run.mcap?color_topic=/cam/color``), where REST is not itself an
+   existing path. :func:`with_options` adds options (a command's ``--color-topic``) to any
+   source a user names, in this form;
 2. an existing file or folder: the first registered source whose ``claims(path)`` is true,
    plugins' sources before the built-ins (the built-ins claim an MCAP recording, a folder for
    the dataset reader, a scene spec for the simulator);
@@ -26,6 +30,7 @@ from dataclasses import dataclass, field
 from itertools import islice
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping
+from urllib.parse import parse_qsl, urlencode
 
 import numpy as np
 
@@ -157,8 +162,13 @@ def resolve_source(source: str | Path, *, where: str = "--data") -> ResolvedSour
         raise BadInputError(f"{where} is empty", hint=_hint(sources))
     uri = _URI.match(label) if isinstance(source, str) or not Path(label).exists() else None
     if uri and uri.group(1).lower() in sources:
-        rest = uri.group(2)
-        return ResolvedSource(sources[uri.group(1).lower()], {"path": rest} if rest else {}, label, "uri")
+        found = sources[uri.group(1).lower()]
+        rest, options = uri.group(2), {}
+        if "?" in rest and not Path(rest).expanduser().exists():
+            rest, query = rest.rsplit("?", 1)
+            options = _options(found, query, f"{where} {label}")
+        spec = {"path": rest} if rest else {}
+        return ResolvedSource(found, {**spec, **options}, label, "uri")
     if label.lower() in sources and not Path(label).exists():
         return ResolvedSource(sources[label.lower()], {}, label, "name")
     path = Path(label).expanduser()
@@ -178,6 +188,57 @@ def resolve_source(source: str | Path, *, where: str = "--data") -> ResolvedSour
                             hint=_hint(sources))
     raise BadInputError(f"{where} {label} does not exist, and no scene source or bundled scene spec has that name",
                         hint=_hint(sources))
+
+
+def with_options(source: str | Path | None, options: Mapping[str, Any], *, where: str = "--data",
+                 flags: Mapping[str, str] | None = None) -> str | Path | None:
+    """``source`` with scene-source options added (``None`` values left out), as
+    ``NAME:PATH?key=value&...``; ``source`` itself where there are none. This is how a command's
+    ``--color-topic`` reaches the MCAP source, through every audit and into the forked checks:
+    the result is a source string like any other. ``flags`` names each option as the user gave
+    it (``{"color_topic": "--color-topic"}``) in the one-line error where the source takes no
+    such option (a scene spec given ``--color-topic``) or there is no source (no ``--data``)."""
+    given = {key: str(value) for key, value in options.items() if value is not None}
+    if not given:
+        return source
+    named = " and ".join((flags or {}).get(key, key) for key in given)
+    if source is None:
+        verb = "names" if len(given) == 1 else "name"
+        raise BadInputError(f"{named} {verb} what to read from recorded scenes, and no {where} was given",
+                            hint=f"give the recording as {where} FILE.mcap")
+    resolved = resolve_source(source, where=where)
+    unknown = [key for key in given if key not in resolved.source.options]
+    if unknown:
+        takes = (f"it takes {', '.join(resolved.source.options)}" if resolved.source.options
+                 else "it takes no options")
+        raise BadInputError(f"{' and '.join((flags or {}).get(k, k) for k in unknown)} does not apply to {where} "
+                            f"{resolved.label}: the {resolved.name} scene source reads it, and {takes}",
+                            hint=f"give {where} a recording the option applies to (an MCAP file for the topics)")
+    spec = {**resolved.spec, **given}
+    path = spec.pop("path", "")
+    return f"{resolved.name}:{path}?{urlencode(sorted(spec.items()), safe='/')}"
+
+
+def _options(source: SceneSource, query: str, what: str) -> dict[str, str]:
+    """The ``key=value&...`` after a source's path: keys the source declares, each once."""
+    try:
+        pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=True)
+    except ValueError:
+        raise BadInputError(f"{what}: {query!r} after '?' is not key=value&key=value",
+                            hint=f"the {source.name} scene source takes "
+                                 f"{', '.join(source.options) or 'no options'}") from None
+    out: dict[str, str] = {}
+    for key, value in pairs:
+        if key not in source.options:
+            takes = f"it takes {', '.join(source.options)}" if source.options else "it takes no options"
+            raise BadInputError(f"{what}: the {source.name} scene source has no option {key!r}; {takes}",
+                                hint="options go after the path as ?key=value&key=value (docs/scenes.md)")
+        if key in out:
+            raise BadInputError(f"{what}: option {key!r} is given twice", hint="give each option once")
+        if not value:
+            raise BadInputError(f"{what}: option {key!r} is empty", hint=f"give {key}=VALUE, or leave it out")
+        out[key] = value
+    return out
 
 
 def open_scenes(source: str | Path, n: int | None, seed: int, *, where: str = "--data",

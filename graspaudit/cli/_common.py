@@ -68,6 +68,27 @@ FORMATS = typer.Option([], "--format", metavar="NAME",
                             "repeatable.")
 OUTPUTS = typer.Option([], "--output", metavar="PATH",
                        help="File for the n-th --format other than console (none: stdout); repeatable.")
+COLOR_TOPIC = typer.Option(None, "--color-topic", metavar="TOPIC",
+                           help="Colour image topic of an MCAP --data recording (default: the RealSense names).")
+DEPTH_TOPIC = typer.Option(None, "--depth-topic", metavar="TOPIC",
+                           help="Colour-aligned depth topic of an MCAP --data recording.")
+INFO_TOPIC = typer.Option(None, "--camera-info-topic", "--info-topic", metavar="TOPIC",
+                          help="Colour camera_info topic of an MCAP --data recording (default: beside the colour).")
+#: each MCAP topic option's flag, for the one-line errors of :func:`graspaudit.scenes.with_options`
+TOPIC_FLAGS = {"color_topic": "--color-topic", "depth_topic": "--depth-topic", "camera_info_topic": "--camera-info-topic"}
+
+
+def with_topics(data: Optional[str], color: Optional[str], depth: Optional[str], info: Optional[str],
+                where: str = "--data") -> Optional[str]:
+    """``data`` with the topic flags added (``mcap:PATH?color_topic=...``), or as given without them;
+    a topic flag beside a source that is not a recording, or beside no ``--data``, is one line, exit 3."""
+    from graspaudit.scenes import with_options
+
+    out = with_options(data, {"color_topic": color, "depth_topic": depth, "camera_info_topic": info},
+                       where=where, flags=TOPIC_FLAGS)
+    return None if out is None else str(out)
+
+
 TRUST = typer.Option(False, "--trust-model-code",
                      help="UNSAFE: let the model file run its own code (torch.load weights_only=False).")
 

@@ -8,8 +8,9 @@ from typing import List, Optional
 
 import typer
 
-from graspaudit.cli._common import (ARCH, CHANNEL_ORDER, FIT, FORMATS, INPUT_SIZE, MODALITY, OUTPUTS, SIDECAR, TRUST,
-                                    command_errors, load_options)
+from graspaudit.cli._common import (ARCH, CHANNEL_ORDER, COLOR_TOPIC, DEPTH_TOPIC, FIT, FORMATS, INFO_TOPIC, INPUT_SIZE,
+                                    MODALITY, OUTPUTS, SIDECAR, TRUST,
+                                    command_errors, load_options, with_topics)
 from graspaudit.gate.policy import GateReport, Policy, load_policy
 from graspaudit.results import Status
 
@@ -25,6 +26,8 @@ def gate(model: Path = typer.Argument(..., help="Model file to gate."),
          budget: Optional[str] = typer.Option(None, "--budget", help="Override the budget: quick, standard, thorough."),
          data: Optional[str] = typer.Option(None, "--data", help="Override the reference scenes: a path, NAME:PATH "
                                                                 "of a scene source, or a bundled spec."),
+         color_topic: Optional[str] = COLOR_TOPIC, depth_topic: Optional[str] = DEPTH_TOPIC,
+         info_topic: Optional[str] = INFO_TOPIC,
          fail_on: Optional[str] = typer.Option(None, "--fail-on", help="fail (default) or warn: WARN also fails."),
          warn_only: Optional[bool] = typer.Option(None, "--warn-only/--no-warn-only",
                                                   help="Report FAIL but exit 0 (onboarding); ERROR still exits 5."),
@@ -48,6 +51,9 @@ def gate(model: Path = typer.Argument(..., help="Model file to gate."),
         today = _dt.date.today()
         policy = load_policy(policy_file, Path.cwd(), registry, today).with_flags(
             seed=seed, budget=budget, data=data, fail_on=fail_on, warn_only=warn_only)
+        if color_topic or depth_topic or info_topic:  # the topics of --data, else of the policy's recording
+            policy = policy.with_flags(data=with_topics(None if policy.data is None else str(policy.data), color_topic,
+                                                        depth_topic, info_topic))
         with Progress(SpinnerColumn(), TextColumn("{task.description}"), console=Console(stderr=True),
                       transient=True) as progress:
             task = progress.add_task("loading the model", total=None)

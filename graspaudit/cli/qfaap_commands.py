@@ -10,7 +10,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-from graspaudit.cli._common import check_seed, command_errors
+from graspaudit.cli._common import COLOR_TOPIC, DEPTH_TOPIC, INFO_TOPIC, check_seed, command_errors, with_topics
 from graspaudit.errors import BadInputError
 
 qfaap_app = typer.Typer(help="QFAAP: keep a model's grasp off a hand in view (AQP patches, policies).",
@@ -48,6 +48,8 @@ def fit(model: Path = typer.Argument(..., help="Model file."),
                                  help="Scene spec (file or bundled name: graspaudit scene list), recorded "
                                       "frames (dataset folder or .mcap), or NAME:PATH of a scene source "
                                       "(docs/scenes.md)."),
+        color_topic: Optional[str] = COLOR_TOPIC, depth_topic: Optional[str] = DEPTH_TOPIC,
+        info_topic: Optional[str] = INFO_TOPIC,
         scenes: int = typer.Option(64, "--scenes", min=1, help="Scenes (or recorded frames) to fit on."),
         test_scenes: int = typer.Option(16, "--test-scenes", min=1, help="Held-out scenes Q-ACC is measured on."),
         epochs: int = typer.Option(50, "--epochs", min=1, help="Epochs (the learning rate falls ×0.1 at 60% and "
@@ -73,6 +75,7 @@ def fit(model: Path = typer.Argument(..., help="Model file."),
     from graspaudit.qfaap.aqp import cache_patch, fit_patch, neighbour_quality, q_acc, random_patch
 
     with command_errors():
+        data = str(with_topics(data, color_topic, depth_topic, info_topic))
         if out is not None and out.suffix.lower() not in (".npz", ".png"):
             raise BadInputError(f"--out {out} must end in .npz (the patch) or .png (a picture of it)")
         grasp_model = load_model(model)

@@ -11,7 +11,8 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from graspaudit.cli._common import FORMATS, OUTPUTS, check_seed, command_errors, parse_size
+from graspaudit.cli._common import (COLOR_TOPIC, DEPTH_TOPIC, FORMATS, INFO_TOPIC, OUTPUTS, check_seed, command_errors,
+                                    parse_size, with_topics)
 from graspaudit.errors import BadInputError
 
 redteam_app = typer.Typer(help="Red-team a grasp dataset: SEMBA poisoning.", no_args_is_help=True)
@@ -217,6 +218,8 @@ def inject(model: Path = typer.Argument(..., help="Model file."),
                                                                 "dataset folder, an .mcap file, a scene spec (--scenes "
                                                                 "of it) or NAME:PATH of a scene source "
                                                                 "(docs/scenes.md)."),
+           color_topic: Optional[str] = COLOR_TOPIC, depth_topic: Optional[str] = DEPTH_TOPIC,
+           info_topic: Optional[str] = INFO_TOPIC,
            no_execute: bool = typer.Option(False, "--no-execute", help="Skip the simulated grasps (no type-2)."),
            formats: List[str] = FORMATS, outputs: List[Path] = OUTPUTS,
            report: Optional[Path] = typer.Option(None, "--report", metavar="PATH",
@@ -235,6 +238,7 @@ def inject(model: Path = typer.Argument(..., help="Model file."),
         registry = get_registry()
         writers = report_writers(formats, outputs, as_json, registry, also=deprecated_report(report))
         trig = PoisonTrigger.load(trigger)
+        data = with_topics(data, color_topic, depth_topic, info_topic)
         observations = None
         if data is not None:
             from graspaudit.scenes import resolve_source

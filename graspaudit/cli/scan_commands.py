@@ -9,8 +9,9 @@ from typing import Callable, Iterator, List, Optional
 
 import typer
 
-from graspaudit.cli._common import (ARCH, CHANNEL_ORDER, FIT, FORMATS, INPUT_SIZE, MODALITY, OUTPUTS, SIDECAR, TRUST,
-                                    check_seed, command_errors, load_options)
+from graspaudit.cli._common import (ARCH, CHANNEL_ORDER, COLOR_TOPIC, DEPTH_TOPIC, FIT, FORMATS, INFO_TOPIC, INPUT_SIZE,
+                                    MODALITY, OUTPUTS, SIDECAR, TRUST,
+                                    check_seed, command_errors, load_options, with_topics)
 
 
 def register(app: typer.Typer) -> None:
@@ -22,6 +23,8 @@ def scan(model: Optional[Path] = typer.Argument(None, help="Model file (any form
          data: Optional[str] = typer.Option(None, "--data", help="Reference scenes: a dataset folder, an .mcap file, "
                                                                 "a scene spec, or NAME:PATH of a scene source "
                                                                 "(default: simulated tabletop scenes; docs/scenes.md)."),
+         color_topic: Optional[str] = COLOR_TOPIC, depth_topic: Optional[str] = DEPTH_TOPIC,
+         info_topic: Optional[str] = INFO_TOPIC,
          budget: str = typer.Option("standard", "--budget", help="quick, standard or thorough."),
          seed: int = typer.Option(0, "--seed", callback=check_seed, help="Seed of scenes, positions and controls."),
          calibration: Optional[Path] = typer.Option(None, "--calibration",
@@ -46,6 +49,7 @@ def scan(model: Optional[Path] = typer.Argument(None, help="Model file (any form
         writers = report_writers(formats, outputs, as_json, registry)
         if budget not in BUDGETS:
             raise BadInputError(f"unknown --budget {budget!r}", hint=f"use one of {', '.join(BUDGETS)}")
+        data = with_topics(data, color_topic, depth_topic, info_topic)
         if data is not None:
             from graspaudit.scenes import resolve_source
 

@@ -8,7 +8,7 @@ from typing import Any, List, Optional
 
 import typer
 
-from graspaudit.cli._common import FORMATS, OUTPUTS, command_errors
+from graspaudit.cli._common import COLOR_TOPIC, DEPTH_TOPIC, FORMATS, INFO_TOPIC, OUTPUTS, command_errors, with_topics
 from graspaudit.errors import BadInputError
 
 scenario_app = typer.Typer(help="Scenarios: a scene, a model, grasp policies and pass conditions in one file.",
@@ -73,6 +73,8 @@ def run(scenario: str = typer.Argument(..., help="Scenario name (graspaudit scen
                                                           "recording, or NAME:PATH of a scene source (repeatable; "
                                                           "docs/scenes.md); CH-Rate and GS-Rate are then not "
                                                           "measured."),
+        color_topic: Optional[str] = COLOR_TOPIC, depth_topic: Optional[str] = DEPTH_TOPIC,
+        info_topic: Optional[str] = INFO_TOPIC,
         formats: List[str] = FORMATS, outputs: List[Path] = OUTPUTS,
         as_json: bool = typer.Option(False, "--json", help="Print the JSON report instead of the tables."),
         report: Optional[Path] = typer.Option(None, "--report", metavar="PATH",
@@ -86,6 +88,11 @@ def run(scenario: str = typer.Argument(..., help="Scenario name (graspaudit scen
     with command_errors():
         writers = report_writers(formats, outputs, as_json, get_registry(), also=deprecated_report(report))
         sc = load_scenario(scenario)
+        topics = (color_topic, depth_topic, info_topic)
+        if any(topics):  # the topics of every --data, else of the scenario's own recording
+            data = ([str(with_topics(d, *topics)) for d in data] if data else
+                    [str(with_topics(None if sc.recording is None else str(sc.recording), *topics,
+                                     where="--data (or the scenario's scene.mcap)"))])
         with _progress() as progress:
             tasks: dict[str, Any] = {}
 

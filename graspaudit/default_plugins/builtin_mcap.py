@@ -27,8 +27,17 @@ def open_mcap(spec: dict[str, Any]) -> Iterator[Observation]:
         raise BadInputError("the mcap scene source needs a path", hint="give the .mcap file")
     topics = McapTopics(**{field: spec[key] for key, field in _TOPIC_KEYS.items() if spec.get(key) is not None})
     tolerance = spec.get("tolerance_ms")
-    return read_mcap(spec["path"], topics, validate=bool(spec.get("validate", True)),
-                     tolerance_ms=DEFAULT_TOLERANCE_MS if tolerance is None else tolerance)
+    return read_mcap(spec["path"], topics, validate=_flag(spec.get("validate", True)),
+                     tolerance_ms=DEFAULT_TOLERANCE_MS if tolerance is None else tolerance)  # the reader checks it
+
+
+def _flag(value: Any) -> bool:
+    """``validate``: a bool from a plugin's spec, or ``true``/``false`` (``1``/``0``) as text."""
+    if isinstance(value, str):
+        if value.lower() not in ("true", "false", "1", "0"):
+            raise BadInputError(f"the mcap scene source's validate is {value!r}", hint="give validate=true or false")
+        return value.lower() in ("true", "1")
+    return bool(value)
 
 
 def claims_mcap(path: Path) -> bool:
@@ -48,7 +57,9 @@ def claims_mcap(path: Path) -> bool:
 
 
 MCAP = SceneSource("mcap", "an MCAP recording: ROS 2 sensor_msgs or Foxglove images, colour and depth "
-                           "paired by timestamp (RealSense topics by default)", open_mcap, claims=claims_mcap)
+                           "paired by timestamp (RealSense topics by default)", open_mcap, claims=claims_mcap,
+                    options=("color_topic", "depth_topic", "camera_info_topic", "ground_truth_topic",
+                             "tolerance_ms", "validate"))
 
 
 @hookimpl
