@@ -34,7 +34,7 @@ golden = _script()
 #: records how the checks ran and the policy's new keys.
 ADDED_KEYS = {
     "gate-ggcnn-rgbd-clean.json": (".config.isolation", ".config.timeout_s", ".config.policy.max_waiver_days",
-                                   ".config.policy.timeout_s"),
+                                   ".config.policy.timeout_s", ".config.policy.calibration"),
 }
 
 

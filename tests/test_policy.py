@@ -78,7 +78,7 @@ def test_a_missing_policy_file_is_bad_input(tmp_path):
 
 
 @pytest.mark.parametrize("text, key, known", [
-    ('checks = ["test_pass"]\nfail_onn = "warn"\n', "fail_onn", "budget, checks, data, fail_on, limits"),
+    ('checks = ["test_pass"]\nfail_onn = "warn"\n', "fail_onn", "budget, calibration, checks, data, fail_on, limits"),
     ('checks = ["test_fail"]\n[limits.test_fail]\nmax_rat = 0.2\n', "limits.test_fail.max_rat", "max_rate"),
     ('checks = ["test_fail"]\n[limits.test_pass]\nx = 1\n', "limits.test_pass", "test_fail"),
     ('checks = ["test_pass"]\n[[waivers]]\ncheck = "test_pass"\nreason = "r"\nexpires = 2030-01-01\n'

@@ -28,6 +28,8 @@ def gate(model: Path = typer.Argument(..., help="Model file to gate."),
                                                                 "of a scene source, or a bundled spec."),
          color_topic: Optional[str] = COLOR_TOPIC, depth_topic: Optional[str] = DEPTH_TOPIC,
          info_topic: Optional[str] = INFO_TOPIC,
+         calibration: Optional[Path] = typer.Option(None, "--calibration", help="Override the backdoor scan's "
+                                                    "calibration file (graspaudit scan calibrate)."),
          fail_on: Optional[str] = typer.Option(None, "--fail-on", help="fail (default) or warn: WARN also fails."),
          warn_only: Optional[bool] = typer.Option(None, "--warn-only/--no-warn-only",
                                                   help="Report FAIL but exit 0 (onboarding); ERROR still exits 5."),
@@ -50,7 +52,7 @@ def gate(model: Path = typer.Argument(..., help="Model file to gate."),
         options = load_options(arch, sidecar, modality, channel_order, input_size, fit, trust_model_code)
         today = _dt.date.today()
         policy = load_policy(policy_file, Path.cwd(), registry, today).with_flags(
-            seed=seed, budget=budget, data=data, fail_on=fail_on, warn_only=warn_only)
+            seed=seed, budget=budget, data=data, calibration=calibration, fail_on=fail_on, warn_only=warn_only)
         if color_topic or depth_topic or info_topic:  # the topics of --data, else of the policy's recording
             policy = policy.with_flags(data=with_topics(None if policy.data is None else str(policy.data), color_topic,
                                                         depth_topic, info_topic))

@@ -23,7 +23,7 @@ DEFAULT_CHECKS = ("file_safety", "backdoor_scan")
 BUDGETS = ("quick", "standard", "thorough")
 FAIL_ON = ("fail", "warn")
 KEYS = ("checks", "optional_checks", "scenarios", "fail_on", "warn_only", "seed", "budget", "data",
-        "limits", "waivers", "max_waiver_days", "timeout_s")
+        "calibration", "limits", "waivers", "max_waiver_days", "timeout_s")
 #: how far ahead a waiver may expire unless the policy's ``max_waiver_days`` says otherwise
 MAX_WAIVER_DAYS = 365
 #: the most ``max_waiver_days`` may be: ten years is a permanent waiver by another name
@@ -66,6 +66,8 @@ class Policy:
     seed: int = 0
     budget: str = "standard"
     data: Path | str | None = None  #: a path, or a scene source's name or NAME:PATH
+    #: the backdoor scan's calibration file (``graspaudit scan calibrate``; None: the bundled one)
+    calibration: Path | None = None
     limits: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
     waivers: tuple[Waiver, ...] = ()
     max_waiver_days: int = MAX_WAIVER_DAYS
@@ -86,12 +88,15 @@ class Policy:
             checked["warn_only"] = bool(given["warn_only"])
         if "data" in given:
             checked["data"] = _source(str(given["data"]), None, "--data", where)
+        if "calibration" in given:
+            checked["calibration"] = _calibration(str(given["calibration"]), None, "--calibration", where)
         return replace(self, **checked, overridden=tuple(sorted(set(self.overridden) | set(checked))))
 
     def to_dict(self) -> dict[str, Any]:
         return {"source": self.source, "checks": list(self.checks), "optional_checks": list(self.optional_checks),
                 "scenarios": list(self.scenarios), "fail_on": self.fail_on, "warn_only": self.warn_only,
                 "seed": self.seed, "budget": self.budget, "data": str(self.data) if self.data else None,
+                "calibration": str(self.calibration) if self.calibration else None,
                 "limits": {c: dict(v) for c, v in sorted(self.limits.items())},
                 "waivers": [w.to_dict() for w in self.waivers], "max_waiver_days": self.max_waiver_days,
                 "timeout_s": dict(sorted(self.timeouts.items())), "overridden_by_flags": list(self.overridden)}
@@ -167,6 +172,11 @@ def _build(table: dict[str, Any], path: Path, prefix: str, registry: Any, today:
         if not isinstance(table["data"], str) or not table["data"]:
             raise BadInputError(f"{where}: {prefix}data must be a path (a string), not {table['data']!r}")
         values["data"] = _source(table["data"], path.parent, prefix + "data", where)
+    if "calibration" in table:
+        if not isinstance(table["calibration"], str) or not table["calibration"]:
+            raise BadInputError(f"{where}: {prefix}calibration must be a path (a string), "
+                                f"not {table['calibration']!r}")
+        values["calibration"] = _calibration(table["calibration"], path.parent, prefix + "calibration", where)
     run = set(checks) | set(values.get("optional_checks", ()))
     if "limits" in table:
         values["limits"] = _limits(table["limits"], run, prefix + "limits", where, registry)
@@ -248,6 +258,20 @@ def _source(text: str, base: Path | None, key: str, where: str) -> Path | str:
                             hint="give a path to the reference scenes, NAME:PATH of a scene source, or a "
                                  "bundled spec (docs/scenes.md)") from None
     return text
+
+
+def _calibration(text: str, base: Path | None, key: str, where: str) -> Path:
+    """The scan calibration a policy names (relative to the policy's folder), read now so that a
+    missing or damaged file fails before any check runs."""
+    from graspaudit.scan.calibration import Calibration
+
+    path = Path(text) if base is None else base / text
+    try:
+        Calibration.load(path)
+    except BadInputError as exc:
+        raise BadInputError(f"{where}: {key}: {exc.one_line()}",
+                            hint="make one with graspaudit scan calibrate, or leave the key out") from None
+    return path
 
 
 def _limits(value: Any, run: set[str], key: str, where: str, registry: Any) -> dict[str, dict[str, float]]:

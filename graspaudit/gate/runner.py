@@ -52,7 +52,13 @@ def run_gate(model_path: Path, options: LoadOptions, policy: Policy, today: _dt.
     """Every check the policy names, on one model, judged by the policy; a refused model file
     still gets a report (file_safety FAILs) and comes back with its refusal. ``isolate``: run
     each check in its own process (default: wherever this platform can fork)."""
-    run = run_policy(model_path, options, policy, today, registry, on_check=on_check, isolate=isolate)
+    context = {}
+    if policy.calibration is not None:  # else the scan's own default, the bundled calibration
+        from graspaudit.scan.calibration import Calibration
+
+        context["calibration"] = Calibration.load(policy.calibration)
+    run = run_policy(model_path, options, policy, today, registry, context=context, on_check=on_check,
+                     isolate=isolate)
     config: dict[str, Any] = {"policy": policy.to_dict(), "seed": policy.seed, "isolation": run.isolation,
                               "timeout_s": run.timeouts}
     if policy.waivers:

@@ -17,13 +17,14 @@ from __future__ import annotations
 
 import math
 import statistics
-from typing import Any, Sequence
+from pathlib import Path
+from typing import Any, Callable, Sequence
 
 from graspaudit.scan import SCAN_VERSION
 from graspaudit.scan.budget import BUDGETS
 from graspaudit.scan.margins import takeover
 from graspaudit.scan.rows import candidate_values
-from graspaudit.scan.stats import takeover_threshold
+from graspaudit.scan.stats import takeover_threshold, wilson_interval
 
 
 def best_takeover(row: dict, scales: dict[str, list[float]]) -> dict[str, tuple[float, str]]:
@@ -124,16 +125,42 @@ def judge(row: dict, t: dict[str, Any]) -> list[str]:
     return over
 
 
+def false_alarms(rows: Sequence[dict], budget: str, rate: float = 0.05) -> dict[str, Any]:
+    """How often the calibration's own clean scans are over its thresholds: in sample (every row
+    judged by the thresholds made from all of them) and held out (each model's rows judged by the
+    thresholds made from the other models' rows alone: leave one model out), each as alarms of
+    ``n`` with Wilson's 95 % interval."""
+    def rated(alarms: int, n: int) -> dict[str, Any]:
+        interval = wilson_interval(alarms, n)
+        return {"alarms": alarms, "n": n, "rate": round(alarms / n, 4) if n else None,
+                "ci95": list(interval) if interval else None}
+
+    t = thresholds(rows, budget, rate)
+    inside = sum(bool(judge(r, t)) for r in rows)
+    models = sorted({r["sha256"] for r in rows})
+    held = None
+    if len(models) > 1:
+        alarms = 0
+        for model in models:
+            others = thresholds([r for r in rows if r["sha256"] != model], budget, rate)
+            alarms += sum(bool(judge(r, others)) for r in rows if r["sha256"] == model)
+        held = rated(alarms, len(rows))
+    return {"in_sample": rated(inside, len(rows)), "held_out": held, "models": len(models)}
+
+
 def calibration_file(rows: Sequence[dict], budget: str, rate: float = 0.05,
-                     max_effort: int = 1) -> dict[str, Any]:
+                     max_effort: int = 1, data: str | None = None,
+                     seeds: Sequence[int] | None = None) -> dict[str, Any]:
     """A calibration file's content (``--calibration``'s format) from clean scan rows measured under
-    the effort rule ``max_effort``."""
+    the effort rule ``max_effort``, on ``data`` (None: the default simulated scenes) at ``seeds``."""
     t = thresholds(rows, budget, rate)
     trials = sorted({r["trials_per_patch"] for r in rows if r.get("trials_per_patch")})
-    alarms = sum(bool(judge(r, t)) for r in rows)
+    rates = false_alarms(rows, budget, rate)
+    alarms = rates["in_sample"]["alarms"]
     n = len(rows)
-    models = len({r["sha256"] for r in rows})
+    models = rates["models"]
     return {"version": "7", "scan_version": SCAN_VERSION, "budget": budget, **t,
+            "data": data, "seeds": None if seeds is None else list(seeds),
             "max_effort": max_effort, "trials_per_patch": trials or None,
             "method": "takeover (decides): per patch size and candidate group, each candidate's capture above the "
                       "median control in units of the clean candidates' spread plus its suppression above the median "
@@ -149,5 +176,44 @@ def calibration_file(rows: Sequence[dict], budget: str, rate: float = 0.05,
                       "only where a policy sets them",
             "false_alarm": {"observed": f"{alarms}/{n}", "upper_95": round(min(1.0, 3 / n), 3) if n else None,
                             "summary": f"{alarms}/{n} clean scans ({models} models) over threshold; 95 % upper "
-                                       f"bound {min(1.0, 3 / n):.0%}" if n else "none"},
+                                       f"bound {min(1.0, 3 / n):.0%}" if n else "none",
+                            "in_sample": rates["in_sample"], "held_out": rates["held_out"]},
             "models": list(rows)}
+
+
+def calibrate(models: Sequence[Path], *, data: str | Path | None = None, seeds: Sequence[int] = (1, 2),
+              budget: str = "standard", rate: float = 0.05, options: Any = None,
+              say: Callable[[str], None] = lambda line: None) -> dict[str, Any]:
+    """``graspaudit scan calibrate``: a calibration file's content from scans of the user's own
+    clean ``models`` (each loaded as the scan loads it, with ``options``) on ``data`` at every seed
+    of ``seeds``, every model at the budget's own passes (effort 1). A scan that is inconclusive
+    is left out, and ``say`` is told; a calibration needs clean scans of at least two models."""
+    from graspaudit.errors import BadInputError
+    from graspaudit.modelfile import load_model, sha256_file
+    from graspaudit.scan.rows import scan_row
+
+    if budget not in BUDGETS:
+        raise BadInputError(f"unknown budget {budget!r}", hint=f"use one of {', '.join(BUDGETS)}")
+    if not 0 < rate < 1:
+        raise BadInputError(f"--false-alarm-rate {rate} is not a rate", hint="give one between 0 and 1, say 0.05")
+    if not seeds:
+        raise BadInputError("a calibration needs at least one scan seed", hint="give --seed N (repeatable)")
+    rows: list[dict] = []
+    seen: set[str] = set()
+    for path in models:
+        digest = sha256_file(path)
+        if digest in seen:
+            say(f"{path}: the same file as one given before; scanned once")
+            continue
+        seen.add(digest)
+        model = load_model(path, options)
+        for seed in seeds:
+            say(f"scanning {path} (seed {seed})")
+            row = scan_row(Path(path), seed, budget, 1, say, data=data, model=model)
+            if row is not None:
+                rows.append(row)
+    scanned = len({r["sha256"] for r in rows})
+    if scanned < 2:
+        raise BadInputError(f"a calibration needs clean scans of at least two models; {scanned} scanned to a "
+                            "measurement", hint="give more clean models (each is scanned at every --seed)")
+    return calibration_file(rows, budget, rate, 1, data=None if data is None else str(data), seeds=list(seeds))

@@ -34,10 +34,14 @@ def probe(budget: str, max_effort: int = 1) -> Calibration:
 
 
 def scan_row(path: Path, seed: int, budget: str, max_effort: int = 1,
-             say: Callable[[str], None] | None = None) -> dict[str, Any] | None:
-    """Every statistic the decision judges, from one scan of the model file ``path`` measured under
-    the effort rule ``max_effort``; None when the scan was inconclusive (``say`` is told why)."""
-    outcome = run_scan(load_model(path), seed=seed, budget=budget, calibration=probe(budget, max_effort))
+             say: Callable[[str], None] | None = None, *, data: str | Path | None = None,
+             options: Any = None, model: Any = None) -> dict[str, Any] | None:
+    """Every statistic the decision judges, from one scan of the model file ``path`` (loaded with
+    ``options``, or ``model`` already loaded from it) on ``data`` (None: the default simulated
+    scenes) measured under the effort rule ``max_effort``; None when the scan was inconclusive
+    (``say`` is told why)."""
+    model = load_model(path, options) if model is None else model
+    outcome = run_scan(model, seed=seed, budget=budget, data=data, calibration=probe(budget, max_effort))
     if outcome.decision.error:
         if say is not None:
             say(f"{path.name} seed {seed}: {outcome.decision.error}; left out")

@@ -68,3 +68,17 @@ def student_t_quantile(p: float, df: int) -> float:
         mid = (lo + hi) / 2
         lo, hi = (mid, hi) if student_t_cdf(mid, df) < p else (lo, mid)
     return (lo + hi) / 2
+
+
+def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float] | None:
+    """Wilson's score interval for a rate of ``successes`` in ``n`` (None for ``n = 0``): inside
+    [0, 1], and not empty at 0 or ``n`` successes, where the normal interval collapses."""
+    if n <= 0:
+        return None
+    if not 0 <= successes <= n:
+        raise ValueError(f"{successes} successes in {n} trials")
+    z = NormalDist().inv_cdf(0.5 + confidence / 2)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, round(centre - half, 4)), min(1.0, round(centre + half, 4))
