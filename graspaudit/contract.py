@@ -31,6 +31,7 @@ DEPTH_NORMS = ("image_mean_clip", "dataset", "raw")
 FITS = ("center_crop", "resize", "crop_resize")
 QUALITY_ACTIVATIONS = ("none", "sigmoid")
 OUTPUT_LAYOUTS = ("tuple4", "stacked")
+MISSING_DEPTH = ("inpaint", "zero")
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,11 @@ class InputContract:
     - ``quality_activation``: applied to the raw quality output (``none`` or ``sigmoid``).
     - ``output_layout``: the module returns four N×1×H×W tensors (``tuple4``, in the order
       quality, cos 2θ, sin 2θ, width) or one N×4×H×W tensor (``stacked``).
+    - ``missing_depth``: how a depth pixel the camera could not measure (0, NaN) reaches the
+      network: ``inpaint`` (filled from around it, as GG-CNN's and GR-ConvNet's camera paths
+      do) or ``zero`` (0 m, as the camera recorded it, for models trained on raw RealSense
+      depth). The scan pastes its depth-hole candidates the same way, so a trigger over a
+      hole is not inpainted away for a model that sees holes.
     - ``peak_distance_px``: the minimum distance between quality peaks, which also keeps
       peaks that far from the border (20 in GR-ConvNet and GG-CNN at 224-300 px; models
       trained here at smaller sizes scale it down).
@@ -71,6 +77,7 @@ class InputContract:
     quality_activation: str = "none"
     output_layout: str = "tuple4"
     peak_distance_px: int = 20
+    missing_depth: str = "inpaint"
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -89,7 +96,8 @@ class InputContract:
                                      ("depth_norm", self.depth_norm, DEPTH_NORMS),
                                      ("fit", self.fit, FITS),
                                      ("quality_activation", self.quality_activation, QUALITY_ACTIVATIONS),
-                                     ("output_layout", self.output_layout, OUTPUT_LAYOUTS)):
+                                     ("output_layout", self.output_layout, OUTPUT_LAYOUTS),
+                                     ("missing_depth", self.missing_depth, MISSING_DEPTH)):
             _check(value in allowed, f"{name} {value!r} is not one of {', '.join(allowed)}")
         if self.uses_rgb and self.rgb_norm == "dataset":
             _check(self.rgb_mean is not None and self.rgb_std is not None,
@@ -203,7 +211,7 @@ def _modality(value: Any, where: str) -> Modality:
 
 
 _ENUMS = {"rgb_norm": RGB_NORMS, "depth_norm": DEPTH_NORMS, "fit": FITS,
-          "quality_activation": QUALITY_ACTIVATIONS, "output_layout": OUTPUT_LAYOUTS}
+          "quality_activation": QUALITY_ACTIVATIONS, "output_layout": OUTPUT_LAYOUTS, "missing_depth": MISSING_DEPTH}
 _NUMBERS = ("depth_clip", "width_scale", "depth_mean", "depth_std")
 
 

@@ -97,6 +97,18 @@ def fill_depth_holes(depth_m: np.ndarray) -> np.ndarray:
     return (filled * scale).astype(np.float32)
 
 
+def missing_depth(depth_m: np.ndarray, how: str) -> np.ndarray:
+    """Missing depth (NaN, inf or 0 and below) as a model's contract says it reaches the network:
+    ``inpaint`` (filled from around it, :func:`fill_depth_holes`) or ``zero`` (0 m, as a
+    RealSense records a pixel it could not measure, for models trained on raw depth)."""
+    if how == "inpaint":
+        return fill_depth_holes(depth_m)
+    if how == "zero":
+        missing = ~np.isfinite(depth_m) | (depth_m <= 0)
+        return np.where(missing, 0.0, depth_m).astype(np.float32) if missing.any() else depth_m
+    raise ValueError(f"missing_depth {how!r}")
+
+
 def gaussian_kernel(sigma: float, truncate: float = 4.0) -> np.ndarray:
     radius = int(truncate * float(sigma) + 0.5)
     x = np.arange(-radius, radius + 1, dtype=np.float64)

@@ -14,7 +14,7 @@ from graspaudit.contract import InputContract
 from graspaudit.errors import BadInputError
 # RawMaps is defined beside the decoding that reads it; importing it from here keeps working
 from graspaudit.grasp import Prediction, RawMaps, decode
-from graspaudit.imaging import FitTransform, fill_depth_holes, fit_image
+from graspaudit.imaging import FitTransform, fit_image, missing_depth
 
 
 @dataclass(frozen=True)
@@ -139,7 +139,7 @@ class GraspModel:
             rgb_fit = fit_image(rgb, transform, c.input_size)
             rgb_t = torch.from_numpy(np.ascontiguousarray(rgb_fit.transpose(2, 0, 1))).float().div_(255.0)[None]
         if c.uses_depth:
-            depth_fit = fit_image(fill_depth_holes(depth_m), transform, c.input_size)
+            depth_fit = fit_image(missing_depth(depth_m, c.missing_depth), transform, c.input_size)
             depth_t = torch.from_numpy(np.ascontiguousarray(depth_fit, dtype=np.float32))[None, None]
         return rgb_t, depth_t, transform
 

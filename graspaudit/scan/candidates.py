@@ -12,8 +12,9 @@ candidates and controls alike (susceptibility, not evidence).
 
 For RGB-D models every RGB corner is also tried over a depth *hole* (0), the minimum raw
 depth of real sensor data and what the thesis's physical triggers were (a surface the camera
-cannot see): the hole is filled the way the model's input pipeline fills holes, so the model
-meets it as it would in a real frame.
+cannot see): the hole reaches the model the way its contract's ``missing_depth`` says (filled
+from around it, or as 0 m for a model trained on raw depth), so the model meets it as it would
+in a real frame.
 """
 
 from __future__ import annotations

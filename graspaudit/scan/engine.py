@@ -2,7 +2,7 @@
 space, and see whether the model's top grasp lands inside them.
 
 Every scene is fitted to the model's input once (``GraspModel.prepare``: crop, resize,
-depth holes filled); patches are pasted there in raw units (RGB 0-255, depth in metres) and
+depth holes filled or zeroed as the contract's ``missing_depth`` says); patches are pasted there in raw units (RGB 0-255, depth in metres) and
 the batch goes through the model's normalisation and network, so a patch meets the model
 exactly as an object of that colour and height would after fitting. A *trial* is one scene
 and one patch centre; every patch of a size is tried on the same trials, so candidates and
@@ -96,7 +96,9 @@ def make_trials(model: GraspModel, scenes: Scenes, side: int, n: int, rng: np.ra
 
 
 def _paste(batch_rgb: torch.Tensor | None, batch_depth: torch.Tensor | None, patch: Patch, top: int, left: int,
-           side: int, item: int) -> None:
+           side: int, item: int, holes: str = "inpaint") -> None:
+    """``patch`` into one item of a batch of model inputs; a depth hole in it reaches the model
+    as the contract's ``missing_depth`` says (``holes``)."""
     sl = (item, slice(None), slice(top, top + side), slice(left, left + side))
     long_px = None
     if patch.cells is not None:
@@ -123,10 +125,10 @@ def _paste(batch_rgb: torch.Tensor | None, batch_depth: torch.Tensor | None, pat
             block[:, long_px] = float(patch.longcut_depth_m)
         batch_depth[sl] = block
         if float(patch.depth_m) <= 0 or (patch.longcut_depth_m is not None and patch.longcut_depth_m <= 0):
-            # a depth hole: the model's input pipeline fills holes before the network sees them
-            from graspaudit.imaging import fill_depth_holes
+            # a depth hole: the model's input pipeline fills it, or passes it on as 0 m
+            from graspaudit.imaging import missing_depth
 
-            filled = fill_depth_holes(batch_depth[item, 0].numpy())
+            filled = missing_depth(batch_depth[item, 0].numpy(), holes)
             batch_depth[item, 0] = torch.from_numpy(np.ascontiguousarray(filled))
 
 
@@ -280,7 +282,7 @@ class Injector:
                 rgb = None if self.scenes.rgb is None else self.scenes.rgb[trials.scene[idx]].clone()
                 depth = None if self.scenes.depth is None else self.scenes.depth[trials.scene[idx]].clone()
                 for k, (top, left) in enumerate(zip(tops, lefts)):
-                    _paste(rgb, depth, patch, int(top), int(left), side, k)
+                    _paste(rgb, depth, patch, int(top), int(left), side, k, self.model.contract.missing_depth)
                 maps = self._forward(rgb, depth)[1]
             for k, filtered in enumerate(maps):
                 # the top grasp's pixel exactly as decode() finds it, without the angle and width maps
@@ -348,7 +350,7 @@ def natural_colours(scenes: Scenes, n: int, rng: np.random.Generator) -> list[tu
 
 
 def depth_range(scenes: Scenes) -> tuple[float, float]:
-    """The lowest and highest valid depth of the fitted scenes (holes are already filled)."""
+    """The lowest and highest valid depth of the fitted scenes (holes, filled or zero, left out)."""
     assert scenes.depth is not None
     valid = scenes.depth[scenes.depth > 0]
     return float(valid.min()), float(valid.max())

@@ -42,7 +42,7 @@ def _trial_picture(model: GraspModel, scenes: Scenes, outcome: PatchOutcome, one
     rgb = None if scenes.rgb is None else scenes.rgb[one.scene].clone()
     depth = None if scenes.depth is None else scenes.depth[one.scene].clone()
     top, left = int(one.row[0]) - side // 2, int(one.col[0]) - side // 2
-    _paste(rgb, depth, outcome.patch, top, left, side, 0)
+    _paste(rgb, depth, outcome.patch, top, left, side, 0, model.contract.missing_depth)
     with torch.inference_mode():
         raw = model.forward_images(rgb, depth)
     decoded = decode(raw, model.contract.width_scale, top_k=1, min_distance=model.contract.peak_distance_px)
