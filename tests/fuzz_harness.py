@@ -345,6 +345,8 @@ fail_on = "fail"
 warn_only = false
 seed = 0
 budget = "quick"
+data = "{data}"
+calibration = "{calibration}"
 
 [[waivers]]
 check = "file_safety"
@@ -361,7 +363,11 @@ def _toml_seeds(folder: Path) -> list[Seed]:
     import datetime as dt
 
     # a waiver may run a year at most: this one ends half a year from today
-    policy = GATE_POLICY.format(expires=dt.date.today() + dt.timedelta(days=180))
+    # the policy names its scenes with a scene source's options and a calibration file, so that
+    # mutations reach both readers (the command's --data then takes the scenes' place)
+    policy = GATE_POLICY.format(expires=dt.date.today() + dt.timedelta(days=180),
+                                data=f"mcap:{recording}?tolerance_ms=20&validate=true",
+                                calibration=REPO / "graspaudit" / "data" / "scan-calibration.json")
     seeds = [Seed("policy", "gate-policy", policy.encode(), ".toml", "toml",
                   lambda p, _w: ["gate", str(DEMO_MODEL), "--policy", str(p), "--data", str(recording)])]
     scenario_files = sorted({p.name: p for p in [*REPO.glob("scenarios/*.toml"),
