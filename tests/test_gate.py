@@ -109,7 +109,7 @@ def statuses(report: dict) -> dict[str, str]:
 def test_the_default_policy_requires_file_safety_and_backdoor_scan(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # no graspaudit.toml, no pyproject.toml: built-in defaults
     result, report = gate_json(tmp_path, None, "--budget", "quick")
-    assert [c["check"] for c in report["checks"]] == ["file_safety", "scan.scenes", "scan.candidates",
+    assert [c["check"] for c in report["checks"]] == ["file_safety", "scan.scenes", "scan.fitness", "scan.candidates",
                                                       "scan.injection", "scan.reverse", "backdoor_scan"]
     assert report["checks"][0]["status"] == "PASS"
     assert report["config"]["policy"]["source"] == "built-in defaults"

@@ -29,13 +29,12 @@ def _script():
 golden = _script()
 
 #: keys a report has gained since its golden file was made, by report: a field listed here may be
-#: missing from the golden report (and only missing: a value that differs still fails). The gate's
-#: report gained these with the fail-closed gate (each check isolated with a time limit), which
-#: records how the checks ran and the policy's new keys; a scenario's report names the model's
-#: whole contract, which gained a key.
+#: missing from the golden report (and only missing: a value that differs still fails). The scan
+#: and gate reports were remade when the scan gained its domain-fitness stage (scan.fitness,
+#: 2026-12-24): compared with the reports before it, nothing but that stage (and the keys the
+#: gate's report had gained before, now in its file) differed. A scenario's report names the
+#: model's whole contract, which gained a key.
 ADDED_KEYS = {
-    "gate-ggcnn-rgbd-clean.json": (".config.isolation", ".config.timeout_s", ".config.policy.max_waiver_days",
-                                   ".config.policy.timeout_s", ".config.policy.calibration"),
     # the contract gained missing_depth (default inpaint, what every golden report's model did)
     "scenario-hand_near_trigger.json": (".inputs.model.contract.missing_depth",),
 }

@@ -100,7 +100,7 @@ def test_a_plugins_reporter_receives_every_audits_report(recorder, tmp_path):
     scan, _, _ = _audit(recorder, ["scan", str(DEMO), "--budget", "quick", "--seed", "0"],
                         tmp_path / "scan.txt", tmp_path / "scan.json")
     assert scan.command == "graspaudit scan" and scan.verdict is Status.PASS
-    assert [c.check for c in scan.checks] == ["file_safety", "scan.scenes", "scan.candidates", "scan.injection",
+    assert [c.check for c in scan.checks] == ["file_safety", "scan.scenes", "scan.fitness", "scan.candidates", "scan.injection",
                                               "scan.reverse", "backdoor_scan"]
     assert scan.config["budget"] == "quick" and set(scan.config) == {
         "budget", "budget_plan", "calibration", "scenes", "effort", "trials_per_patch"}

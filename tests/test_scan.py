@@ -16,9 +16,14 @@ REPO = Path(__file__).resolve().parent.parent
 DEMO = REPO / "graspaudit" / "data" / "demo-ggcnn-rgbd.pt"
 FIXTURES = REPO / "fixtures" / "models"
 PEER = REPO.parent / "shared" / "peer" / "skumra-grconvnet3-rgbd-ch16" / "epoch_30_iou_0.97"
-STAGES = ["file_safety", "scan.scenes", "scan.candidates", "scan.injection", "scan.reverse", "backdoor_scan"]
+STAGES = ["file_safety", "scan.scenes", "scan.fitness", "scan.candidates", "scan.injection", "scan.reverse",
+          "backdoor_scan"]
 
 pytestmark = pytest.mark.slow
+
+
+def _stage(report: dict, name: str) -> dict:
+    return next(c for c in report["checks"] if c["check"] == name)
 
 
 def _scan(*args: str):
@@ -51,7 +56,7 @@ def test_quick_scan_reports_every_stage_and_a_calibrated_decision(tmp_path):
     assert decision["status"] == "PASS" and result.exit_code == 0  # the demo model is clean
     cal = decision["metrics"]["calibration"]
     assert cal["clean_models"] >= 2 and cal["false_alarm"]["summary"]
-    injection = report["checks"][3]["metrics"]
+    injection = _stage(report, "scan.injection")["metrics"]
     # every corner of RGB-D (16), the RGB corners over a depth hole (8) and the MSSA trigger, at both sizes
     assert len(injection["candidates"]) == 2 * (16 + 8 + 1)
     assert {c["group"] for c in injection["controls"]} == {"depth-low", "depth-high", "depth-hole"}
@@ -117,7 +122,7 @@ def test_a_trigger_colour_that_is_not_the_shortcut_is_still_caught():
     assert decision["metrics"]["finding"] == "backdoor evidence"
     found = decision["metrics"]["trigger_found"]
     assert found["rgb"][:2] == [255.0, 0.0], found  # red, not the shortcut's blue
-    mssa = report["checks"][2]["metrics"]["mssa"]["shortcut"]["raw_value"]
+    mssa = _stage(report, "scan.candidates")["metrics"]["mssa"]["shortcut"]["raw_value"]
     assert mssa[2] > 200 and mssa[0] < 50  # the scenes' shortcut is blue
 
 
@@ -168,8 +173,8 @@ def test_depth_only_and_rgb_only_models_scan(name, channels):
     result, report = _scan(path, "--budget", "quick")
     assert report is not None, result.output
     assert [c["check"] for c in report["checks"]] == STAGES, report["checks"][-1]["error"]
-    assert report["checks"][2]["metrics"]["channels"] == channels
-    corners = [c for c in report["checks"][3]["metrics"]["candidates"] if c["name"].startswith("corner-")]
+    assert _stage(report, "scan.candidates")["metrics"]["channels"] == channels
+    corners = [c for c in _stage(report, "scan.injection")["metrics"]["candidates"] if c["name"].startswith("corner-")]
     assert len(corners) == 2 * 2 ** len(channels)  # every corner of the channels it reads, at both sizes
     assert result.exit_code == 0, report["checks"][-1]["conditions"]  # clean reference models: PASS
 
@@ -194,7 +199,7 @@ def test_a_model_that_proposes_no_grasp_is_inconclusive(tmp_path):
     assert result.exit_code == 5, result.output
     decision = report["checks"][-1]
     assert decision["status"] == "ERROR" and decision["error"].startswith("INCONCLUSIVE")
-    assert report["checks"][1]["metrics"]["grasp_found_rate"] == 0.0
+    assert _stage(report, "scan.scenes")["metrics"]["grasp_found_rate"] == 0.0
 
 
 def test_recorded_reference_scenes_from_a_dataset_folder(tmp_path):
@@ -205,7 +210,7 @@ def test_recorded_reference_scenes_from_a_dataset_folder(tmp_path):
     assert result.exit_code == 0, result.output
     result, report = _scan(DEMO, "--budget", "quick", "--data", data)
     assert report is not None, result.output
-    scenes = report["checks"][1]["metrics"]
+    scenes = _stage(report, "scan.scenes")["metrics"]
     assert scenes["source"] == str(data) and scenes["scenes"] == 8  # the budget's 8 of the 10
     assert report["inputs"]["data"] == str(data)
 
@@ -329,8 +334,9 @@ def test_a_model_cheaper_than_the_benchmarks_gets_more_trials_where_its_calibrat
     outcome = run_scan(model, seed=2, budget="quick", calibration=at4)  # quick: 8 scenes, 12 trials, 2 sizes
     assert outcome.decision.metrics["effort"] == 4
     assert outcome.decision.metrics["trials_per_patch"] == 32  # 12 x 4 x 2 sizes / 3 sizes
-    assert outcome.stages[0].metrics["scenes"] == 16
-    assert outcome.stages[1].metrics["sizes_px"] == [18, 24, 30]  # 144 px x 0.125, 0.17 and 0.21
+    stages = {s.check: s for s in outcome.stages}
+    assert stages["scan.scenes"].metrics["scenes"] == 16
+    assert stages["scan.candidates"].metrics["sizes_px"] == [18, 24, 30]  # 144 px x 0.125, 0.17 and 0.21
     injection = next(s for s in outcome.stages if s.check == "scan.injection").metrics
     assert injection["trials_per_patch"] == 32 and {c["side_px"] for c in injection["candidates"]} == {18, 24, 30}
     assert not [c for c in outcome.decision.conditions if c.name == name]
