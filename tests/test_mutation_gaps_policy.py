@@ -301,3 +301,76 @@ def test_the_reference_scenes_may_be_a_bundled_spec_a_relative_path_or_nothing_e
     assert "give a path to the reference scenes, NAME:PATH of a scene source, or a bundled spec" in line
     flagged = Policy().with_flags(data="train_tabletop")
     assert flagged.data == "train_tabletop" and flagged.overridden == ("data",)
+
+
+# ---------------------------------------------------------------- every key's one line names the file and the key
+
+
+@pytest.mark.parametrize("text, line", [
+    ('checks = "file_safety"\n', "{where}: checks must be a list of names, not 'file_safety'. "
+                                 'e.g. checks = ["file_safety"]'),
+    ('checks = ["file_safety", " "]\n', "{where}: checks must be a list of names"),
+    ('checks = []\n', '{where}: checks is empty. a gate must require at least one check, e.g. checks = ["file_safety"]'),
+    ('checks = ["file_safety", "File_Safety"]\n', "{where}: checks names file_safety more than once"),
+    ('checks = ["file_safety"]\noptional_checks = ["file_safety"]\n',
+     "{where}: file_safety is in both checks and optional_checks. a check is either required or optional"),
+    ('budget = "huge"\n', "{where}: budget is 'huge'. use one of: quick, standard, thorough"),
+    ('fail_on = "never"\n', "{where}: fail_on is 'never'. use one of: fail, warn"),
+    ('seed = -1\n', "{where}: seed is -1. a seed is a whole number from 0 to 4294967295"),
+    ('seed = "0"\n', "{where}: seed must be an integer, not '0'"),
+    ('data = 3\n', "{where}: data must be a path (a string), not 3"),
+    ('data = ""\n', "{where}: data must be a path (a string), not ''"),
+    ('max_waiver_days = 0\n', "{where}: max_waiver_days is 0. give a number of days from 1 to 3650"),
+    ('max_waiver_days = 3651\n', "{where}: max_waiver_days is 3651. give a number of days from 1 to 3650"),
+    ('max_waiver_days = "9"\n', "{where}: max_waiver_days must be an integer, not '9'"),
+    ('[timeout_s]\nfile_safety = 86401\n', "{where}: timeout_s.file_safety is 86401. give seconds above 0 and at "
+                                          "most 86400 (a day)"),
+    ('[timeout_s]\nfile_safety = 0\n', "{where}: timeout_s.file_safety is 0"),
+    ('[timeout_s]\nfile_safety = "long"\n', "{where}: timeout_s.file_safety must be a number, not 'long'"),
+    ('[timeout_s]\nnot_run = 5\n', "{where}: unknown key timeout_s.not_run. known keys: backdoor_scan, file_safety"),
+    ('[limits.backdoor_scan]\nfalse_alarm_rate = 0.6\n',
+     "{where}: limits.backdoor_scan.false_alarm_rate is 0.6, outside 1e-06 to 0.5. backdoor_scan judges nothing "
+     "sensibly with such a false_alarm_rate; give a value in range"),
+    ('[limits.backdoor_scan]\nmargin = inf\n', "{where}: limits.backdoor_scan.margin is inf, not a finite number. "
+                                               "a threshold of inf or nan judges nothing; give the value it should be"),
+    ('[limits.file_safety]\nx = 1\n', "{where}: unknown key limits.file_safety.x. check file_safety has no limits a "
+                                      "policy can set"),
+])
+def test_each_wrong_key_is_one_line_naming_the_file_the_key_and_what_to_give(tmp_path, text, line):
+    with pytest.raises(BadInputError) as caught:
+        _policy(tmp_path, text)
+    got = caught.value.one_line()
+    assert got.startswith(line.format(where=tmp_path / "graspaudit.toml")), got
+
+
+def test_a_pyproject_tables_errors_name_its_keys_under_tool_graspaudit(tmp_path):
+    path = tmp_path / "pyproject.toml"
+    path.write_text('[tool.graspaudit]\nbudget = "huge"\n')
+    with pytest.raises(BadInputError) as caught:
+        load_policy(path, tmp_path, today=TODAY)
+    assert caught.value.one_line().startswith(f"{path}: tool.graspaudit.budget is 'huge'")
+
+
+def test_the_bounds_themselves_are_allowed(tmp_path):
+    policy = _policy(tmp_path, 'max_waiver_days = 3650\noptional_checks = ["trigger_injection"]\n'
+                               '[timeout_s]\nfile_safety = 86400\n'
+                               '[limits.backdoor_scan]\nfalse_alarm_rate = 0.5\nreverse_capture = 1.0\n'
+                               '[[waivers]]\ncheck = "trigger_injection"\nreason = "r"\nexpires = 2036-12-21\n')
+    assert policy.max_waiver_days == 3650 and policy.timeouts == {"file_safety": 86400.0}
+    assert policy.limits["backdoor_scan"] == {"false_alarm_rate": 0.5, "reverse_capture": 1.0}
+    assert policy.waivers[0].check == "trigger_injection"  # an optional check may be waived
+    assert _policy(tmp_path, "max_waiver_days = 1\n").max_waiver_days == 1
+    low = _policy(tmp_path, "[limits.backdoor_scan]\nfalse_alarm_rate = 0.000001\n")
+    assert low.limits["backdoor_scan"]["false_alarm_rate"] == 1e-6
+
+
+@pytest.mark.parametrize("flags, line", [
+    ({"budget": "huge"}, "the command line: --budget is 'huge'"),
+    ({"fail_on": "never"}, "the command line: --fail-on is 'never'"),
+    ({"seed": -3}, "the command line: --seed is -3"),
+    ({"data": "nowhere"}, "the command line: --data nowhere does not exist and is no scene source"),
+])
+def test_a_wrong_flag_is_one_line_naming_the_flag(flags, line):
+    with pytest.raises(BadInputError) as caught:
+        Policy().with_flags(**flags)
+    assert caught.value.one_line().startswith(line)
