@@ -44,3 +44,19 @@ class PluginError(GraspauditError):
     """A plugin is missing, broken, or does not provide what was asked for."""
 
     exit_code = ExitCode.PLUGIN_ERROR
+
+
+def path_error(exc: BaseException) -> BadInputError | None:
+    """The one-line error for a path no file can have: longer than the system allows
+    (``ENAMETOOLONG``) or holding a NUL byte. Such a path comes from the user (a flag, a key of a
+    policy, scenario or spec), so it is bad input (exit 3), never a bug; None for anything else."""
+    import errno
+
+    if isinstance(exc, OSError) and exc.errno == errno.ENAMETOOLONG:
+        name = str(exc.filename or "")
+        shown = name if len(name) <= 120 else f"{name[:120]}..."
+        return BadInputError(f"the path {shown} ({len(name)} characters) is longer than this system allows",
+                             hint="check the path given")
+    if isinstance(exc, ValueError) and "embedded null byte" in str(exc):
+        return BadInputError("a path holds a NUL byte, which no file name can", hint="check the path given")
+    return None

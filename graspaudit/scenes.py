@@ -65,7 +65,7 @@ class ResolvedSource:
     def file(self) -> Path | None:
         """The file the frames come from, where they come from one (for its hash in a report)."""
         path = self.spec.get("path")
-        return Path(path) if path is not None and Path(path).is_file() else None
+        return Path(path) if path is not None and path_exists(path) and Path(path).is_file() else None
 
     @contextlib.contextmanager
     def frames(self, count: int | None = None, seed: int | None = None) -> Iterator[Iterator[Observation]]:
@@ -151,6 +151,20 @@ class ResolvedSource:
         return obs
 
 
+def path_exists(text: str | Path) -> bool:
+    """Whether ``text`` names an existing file or folder; a name no file can have (longer than
+    the system allows, a NUL byte in it) names none, rather than raising."""
+    try:
+        return Path(text).expanduser().exists()
+    except (OSError, ValueError):
+        return False
+
+
+def _shown(text: str, most: int = 200) -> str:
+    """``text`` as a one-line error shows it: cut to ``most`` characters."""
+    return text if len(text) <= most else f"{text[:most]}... ({len(text)} characters)"
+
+
 def resolve_source(source: str | Path, *, where: str = "--data") -> ResolvedSource:
     """The registered scene source that reads ``source`` (the order is in the module's docstring);
     ``where`` names the option or key in the one-line error when none does."""
@@ -160,33 +174,35 @@ def resolve_source(source: str | Path, *, where: str = "--data") -> ResolvedSour
     label = str(source)
     if not label:
         raise BadInputError(f"{where} is empty", hint=_hint(sources))
-    uri = _URI.match(label) if isinstance(source, str) or not Path(label).exists() else None
+    uri = _URI.match(label) if isinstance(source, str) or not path_exists(label) else None
     if uri and uri.group(1).lower() in sources:
         found = sources[uri.group(1).lower()]
         rest, options = uri.group(2), {}
-        if "?" in rest and not Path(rest).expanduser().exists():
+        if "?" in rest and not path_exists(rest):
             rest, query = rest.rsplit("?", 1)
-            options = _options(found, query, f"{where} {label}")
+            options = _options(found, query, f"{where} {_shown(label)}")
         spec = {"path": rest} if rest else {}
         return ResolvedSource(found, {**spec, **options}, label, "uri")
-    if label.lower() in sources and not Path(label).exists():
+    if label.lower() in sources and not path_exists(label):
         return ResolvedSource(sources[label.lower()], {}, label, "name")
     path = Path(label).expanduser()
-    if path.exists():
+    if path_exists(label):
         for candidate in sorted(sources.values(), key=lambda s: s.plugin == "graspaudit"):
             claims = getattr(candidate, "claims", None)
             if claims is not None and ResolvedSource(candidate, label=label)._guard(lambda: claims(path)):
                 return ResolvedSource(candidate, {"path": str(path)}, label, "path")
         kind = "folder" if path.is_dir() else "file"
-        raise BadInputError(f"{where} {label}: no scene source can read this {kind}", hint=_hint(sources))
+        raise BadInputError(f"{where} {_shown(label)}: no scene source can read this {kind}", hint=_hint(sources))
     from graspaudit.sim.spec import bundled_specs
 
     if label in bundled_specs() and "sim" in sources:
         return ResolvedSource(sources["sim"], {"path": label}, label, "bundled spec")
     if uri:
-        raise BadInputError(f"{where} {label}: there is no scene source {uri.group(1)!r}, and no such file",
+        raise BadInputError(f"{where} {_shown(label)}: there is no scene source {_shown(uri.group(1))!r}, and no "
+                            "such file",
                             hint=_hint(sources))
-    raise BadInputError(f"{where} {label} does not exist, and no scene source or bundled scene spec has that name",
+    raise BadInputError(f"{where} {_shown(label)} does not exist, and no scene source or bundled scene spec has "
+                        "that name",
                         hint=_hint(sources))
 
 

@@ -30,6 +30,14 @@ def command_errors() -> Iterator[None]:
         raise typer.Exit(int(exc.exit_code)) from None
     except (typer.Exit, typer.Abort, KeyboardInterrupt):
         raise
+    except (OSError, ValueError) as exc:
+        from graspaudit.errors import path_error
+
+        bad = path_error(exc)
+        if bad is None:
+            _internal(exc)
+        error_line(bad.one_line())
+        raise typer.Exit(int(bad.exit_code)) from None
     except MemoryError:
         # the readers check the limits before allocating; what still runs out of memory is an input
         # too big for this machine (exit 3), not a bug to report
@@ -37,11 +45,16 @@ def command_errors() -> Iterator[None]:
                    "(graspaudit --limit NAME=VALUE, docs/model-files.md), or use a machine with more memory")
         raise typer.Exit(int(ExitCode.BAD_INPUT)) from None
     except Exception as exc:  # noqa: BLE001 - the last line of defence
-        if os.environ.get(DEBUG_ENV):
-            raise
-        error_line(f"internal error ({type(exc).__name__}: {exc}); please report it with the output of "
-                   f"{DEBUG_ENV}=1 graspaudit ...")
-        raise typer.Exit(int(ExitCode.INTERNAL)) from None
+        _internal(exc)
+
+
+def _internal(exc: BaseException) -> None:
+    """A bug of graspaudit: exit 70 with one line (the traceback with ``GRASPAUDIT_DEBUG=1``)."""
+    if os.environ.get(DEBUG_ENV):
+        raise exc
+    error_line(f"internal error ({type(exc).__name__}: {exc}); please report it with the output of "
+               f"{DEBUG_ENV}=1 graspaudit ...")
+    raise typer.Exit(int(ExitCode.INTERNAL)) from None
 
 
 #: seeds are non-negative and below 2**31: numpy, torch and pybullet all take them, and seed + i stays an int32

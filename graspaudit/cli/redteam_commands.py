@@ -241,11 +241,11 @@ def inject(model: Path = typer.Argument(..., help="Model file."),
         data = with_topics(data, color_topic, depth_topic, info_topic)
         observations = None
         if data is not None:
-            from graspaudit.scenes import resolve_source
+            from graspaudit.scenes import path_exists, resolve_source
 
             source = resolve_source(data, where="--data")
             observations = source.observations(scenes if source.generated else None, seed)
-            data = Path(data) if Path(data).exists() else data  # a path is reported as a path
+            data = Path(data) if path_exists(data) else data  # a path is reported as a path
         with checks_progress("loading the model") as on_check:
             out, error = run_inject(model, trig, trigger_path=trigger, scenes=scenes, seed=seed,
                                       execute=not no_execute, data=data, observations=observations,

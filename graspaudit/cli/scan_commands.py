@@ -86,10 +86,10 @@ def scan(model: Optional[Path] = typer.Argument(None, help="Model file (any form
             raise BadInputError(f"unknown --budget {budget!r}", hint=f"use one of {', '.join(BUDGETS)}")
         data = with_topics(data, color_topic, depth_topic, info_topic)
         if data is not None:
-            from graspaudit.scenes import resolve_source
+            from graspaudit.scenes import path_exists, resolve_source
 
             resolve_source(data, where="--data")  # a source nothing reads fails before the model loads
-            data = Path(data) if Path(data).exists() else data  # a path is reported as a path
+            data = Path(data) if path_exists(data) else data  # a path is reported as a path
         cal = Calibration.load(calibration)
         options = load_options(arch, sidecar, modality, channel_order, input_size, fit, trust_model_code)
         with checks_progress("loading the model") as on_check:

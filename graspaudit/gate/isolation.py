@@ -62,8 +62,9 @@ USER_ERROR_CODES = (3, 6)
 
 
 def _user_error(exc: BaseException) -> tuple[int, str, str | None] | None:
-    from graspaudit.errors import GraspauditError
+    from graspaudit.errors import GraspauditError, path_error
 
+    exc = path_error(exc) or exc  # a path no file can have is the user's, as everywhere
     if not isinstance(exc, GraspauditError) or int(exc.exit_code) not in USER_ERROR_CODES:
         return None
     hint = exc.hint if isinstance(exc.hint, str) else None

@@ -246,15 +246,16 @@ def _source(text: str, base: Path | None, key: str, where: str) -> Path | str:
     """The reference scenes a policy names: an existing file or folder (relative to the policy's
     folder), else any scene source ``graspaudit scan --data`` reads (``NAME:PATH``, a source's
     name, a bundled spec), checked now so that a misspelt one fails before any check runs."""
-    from graspaudit.scenes import resolve_source
+    from graspaudit.scenes import path_exists, resolve_source
 
     path = Path(text) if base is None else base / text
-    if path.exists():
+    if path_exists(path):
         return path
     try:
         resolve_source(text, where=key)
     except BadInputError:
-        raise BadInputError(f"{where}: {key} {path} does not exist and is no scene source graspaudit reads",
+        shown = str(path) if len(str(path)) <= 200 else f"{str(path)[:200]}... ({len(str(path))} characters)"
+        raise BadInputError(f"{where}: {key} {shown} does not exist and is no scene source graspaudit reads",
                             hint="give a path to the reference scenes, NAME:PATH of a scene source, or a "
                                  "bundled spec (docs/scenes.md)") from None
     return text
