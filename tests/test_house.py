@@ -123,3 +123,27 @@ def test_no_import_circle_even_through_imports_deferred_into_functions():
     # a deferred import that closes a circle hides a shared piece in the wrong module
     # (grasp <-> models.adapter, qfaap.segment <-> qfaap.learned were two): move it to its owner
     assert cycles({m: top | deferred for m, (top, deferred) in GRAPH.items()}) == []
+
+
+#: the top-level modules graspaudit may import beyond the standard library: its declared
+#: dependencies (pyproject's ``dependencies``) under their import names, and what those bring
+#: (protobuf with mcap-protobuf-support, lz4 and zstandard with mcap, pybullet_data with
+#: pybullet). typer now vendors its own click and no longer installs it: importing click worked
+#: in a long-lived environment and broke a clean one.
+DECLARED = {"torch", "numpy", "typer", "rich", "pluggy", "cv2", "mcap", "mcap_ros2", "mcap_protobuf", "pybullet",
+            "pybullet_data", "google", "lz4", "zstandard", "graspaudit"}
+
+
+def test_every_import_is_the_standard_library_or_a_declared_dependency():
+    import sys
+
+    found: dict[str, set[str]] = {}
+    for module, path in MODULES.items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [node.module] if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module else [])
+            for name in names:
+                found.setdefault(name.split(".")[0], set()).add(module)
+    strangers = {root: sorted(where) for root, where in found.items()
+                 if root not in sys.stdlib_module_names and root not in DECLARED}
+    assert not strangers, f"imports of undeclared packages: {strangers}"

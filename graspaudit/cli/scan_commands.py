@@ -11,9 +11,8 @@ from __future__ import annotations
 import contextlib
 import sys
 from pathlib import Path
-from typing import Callable, Iterator, List, Optional
+from typing import Any, Callable, Iterator, List, Optional
 
-import click
 import typer
 from typer.core import TyperCommand, TyperGroup
 
@@ -29,7 +28,7 @@ _DEFAULT = "model"
 class _ScanGroup(TyperGroup):
     """``scan``: the scan unless the first word names a subcommand (``calibrate``)."""
 
-    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+    def parse_args(self, ctx: Any, args: list[str]) -> list[str]:
         if not args or args[0] not in self.commands or args[0] == _DEFAULT:
             args = [_DEFAULT, *args]
         return super().parse_args(ctx, args)
@@ -38,7 +37,7 @@ class _ScanGroup(TyperGroup):
 class _ScanCommand(TyperCommand):
     """The default command's usage line is the group's own: ``graspaudit scan [OPTIONS] [MODEL]``."""
 
-    def format_usage(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+    def format_usage(self, ctx: Any, formatter: Any) -> None:
         path = ctx.parent.command_path if ctx.parent is not None else ctx.command_path
         formatter.write_usage(path, " ".join(self.collect_usage_pieces(ctx)))
 
