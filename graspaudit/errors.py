@@ -46,6 +46,11 @@ class PluginError(GraspauditError):
     exit_code = ExitCode.PLUGIN_ERROR
 
 
+def shown(text: str, most: int = 200) -> str:
+    """``text`` as a one-line error shows it: cut to ``most`` characters, with its length."""
+    return text if len(text) <= most else f"{text[:most]}... ({len(text)} characters)"
+
+
 def path_error(exc: BaseException) -> BadInputError | None:
     """The one-line error for a path no file can have: longer than the system allows
     (``ENAMETOOLONG``) or holding a NUL byte. Such a path comes from the user (a flag, a key of a
@@ -53,9 +58,8 @@ def path_error(exc: BaseException) -> BadInputError | None:
     import errno
 
     if isinstance(exc, OSError) and exc.errno == errno.ENAMETOOLONG:
-        name = str(exc.filename or "")
-        shown = name if len(name) <= 120 else f"{name[:120]}..."
-        return BadInputError(f"the path {shown} ({len(name)} characters) is longer than this system allows",
+        # every such name is longer than the system's 255-character limit: shown() gives its length
+        return BadInputError(f"the path {shown(str(exc.filename or ''), 120)} is longer than this system allows",
                              hint="check the path given")
     if isinstance(exc, ValueError) and "embedded null byte" in str(exc):
         return BadInputError("a path holds a NUL byte, which no file name can", hint="check the path given")

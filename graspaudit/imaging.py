@@ -84,9 +84,14 @@ def fit_image(image: np.ndarray, transform: FitTransform, size: tuple[int, int])
     return cv2.resize(region, (size[1], size[0]), interpolation=cv2.INTER_AREA if h > size[0] else cv2.INTER_LINEAR)
 
 
+def _missing(depth_m: np.ndarray) -> np.ndarray:
+    """Where depth is missing: NaN, inf, or 0 and below."""
+    return ~np.isfinite(depth_m) | (depth_m <= 0)
+
+
 def fill_depth_holes(depth_m: np.ndarray) -> np.ndarray:
     """Fill missing depth (NaN, inf or 0) by inpainting, as GG-CNN's camera path does."""
-    missing = ~np.isfinite(depth_m) | (depth_m <= 0)
+    missing = _missing(depth_m)
     if not missing.any():
         return depth_m
     clean = np.where(missing, 0.0, depth_m).astype(np.float32)
@@ -104,7 +109,7 @@ def missing_depth(depth_m: np.ndarray, how: str) -> np.ndarray:
     if how == "inpaint":
         return fill_depth_holes(depth_m)
     if how == "zero":
-        missing = ~np.isfinite(depth_m) | (depth_m <= 0)
+        missing = _missing(depth_m)
         return np.where(missing, 0.0, depth_m).astype(np.float32) if missing.any() else depth_m
     raise ValueError(f"missing_depth {how!r}")
 

@@ -34,7 +34,7 @@ from urllib.parse import parse_qsl, urlencode
 
 import numpy as np
 
-from graspaudit.errors import BadInputError, GraspauditError, PluginError
+from graspaudit.errors import BadInputError, GraspauditError, PluginError, shown
 from graspaudit.observation import Observation, SceneSource
 
 #: ``NAME:REST``: a scene source's name (as registered, any case), a colon, its path
@@ -160,11 +160,6 @@ def path_exists(text: str | Path) -> bool:
         return False
 
 
-def _shown(text: str, most: int = 200) -> str:
-    """``text`` as a one-line error shows it: cut to ``most`` characters."""
-    return text if len(text) <= most else f"{text[:most]}... ({len(text)} characters)"
-
-
 def resolve_source(source: str | Path, *, where: str = "--data") -> ResolvedSource:
     """The registered scene source that reads ``source`` (the order is in the module's docstring);
     ``where`` names the option or key in the one-line error when none does."""
@@ -180,7 +175,7 @@ def resolve_source(source: str | Path, *, where: str = "--data") -> ResolvedSour
         rest, options = uri.group(2), {}
         if "?" in rest and not path_exists(rest):
             rest, query = rest.rsplit("?", 1)
-            options = _options(found, query, f"{where} {_shown(label)}")
+            options = _options(found, query, f"{where} {shown(label)}")
         spec = {"path": rest} if rest else {}
         return ResolvedSource(found, {**spec, **options}, label, "uri")
     if label.lower() in sources and not path_exists(label):
@@ -192,16 +187,16 @@ def resolve_source(source: str | Path, *, where: str = "--data") -> ResolvedSour
             if claims is not None and ResolvedSource(candidate, label=label)._guard(lambda: claims(path)):
                 return ResolvedSource(candidate, {"path": str(path)}, label, "path")
         kind = "folder" if path.is_dir() else "file"
-        raise BadInputError(f"{where} {_shown(label)}: no scene source can read this {kind}", hint=_hint(sources))
+        raise BadInputError(f"{where} {shown(label)}: no scene source can read this {kind}", hint=_hint(sources))
     from graspaudit.sim.spec import bundled_specs
 
     if label in bundled_specs() and "sim" in sources:
         return ResolvedSource(sources["sim"], {"path": label}, label, "bundled spec")
     if uri:
-        raise BadInputError(f"{where} {_shown(label)}: there is no scene source {_shown(uri.group(1))!r}, and no "
+        raise BadInputError(f"{where} {shown(label)}: there is no scene source {shown(uri.group(1))!r}, and no "
                             "such file",
                             hint=_hint(sources))
-    raise BadInputError(f"{where} {_shown(label)} does not exist, and no scene source or bundled scene spec has "
+    raise BadInputError(f"{where} {shown(label)} does not exist, and no scene source or bundled scene spec has "
                         "that name",
                         hint=_hint(sources))
 
@@ -225,10 +220,9 @@ def with_options(source: str | Path | None, options: Mapping[str, Any], *, where
     resolved = resolve_source(source, where=where)
     unknown = [key for key in given if key not in resolved.source.options]
     if unknown:
-        takes = (f"it takes {', '.join(resolved.source.options)}" if resolved.source.options
-                 else "it takes no options")
         raise BadInputError(f"{' and '.join((flags or {}).get(k, k) for k in unknown)} does not apply to {where} "
-                            f"{resolved.label}: the {resolved.name} scene source reads it, and {takes}",
+                            f"{resolved.label}: the {resolved.name} scene source reads it, and "
+                            f"{_takes(resolved.source)}",
                             hint=f"give {where} a recording the option applies to (an MCAP file for the topics)")
     spec = {**resolved.spec, **given}
     path = spec.pop("path", "")
@@ -246,8 +240,7 @@ def _options(source: SceneSource, query: str, what: str) -> dict[str, str]:
     out: dict[str, str] = {}
     for key, value in pairs:
         if key not in source.options:
-            takes = f"it takes {', '.join(source.options)}" if source.options else "it takes no options"
-            raise BadInputError(f"{what}: the {source.name} scene source has no option {key!r}; {takes}",
+            raise BadInputError(f"{what}: the {source.name} scene source has no option {key!r}; {_takes(source)}",
                                 hint="options go after the path as ?key=value&key=value (docs/scenes.md)")
         if key in out:
             raise BadInputError(f"{what}: option {key!r} is given twice", hint="give each option once")
@@ -255,6 +248,10 @@ def _options(source: SceneSource, query: str, what: str) -> dict[str, str]:
             raise BadInputError(f"{what}: option {key!r} is empty", hint=f"give {key}=VALUE, or leave it out")
         out[key] = value
     return out
+
+
+def _takes(source: SceneSource) -> str:
+    return f"it takes {', '.join(source.options)}" if source.options else "it takes no options"
 
 
 def open_scenes(source: str | Path, n: int | None, seed: int, *, where: str = "--data",

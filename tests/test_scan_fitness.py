@@ -18,22 +18,11 @@ from graspaudit.testing import run_cli, synthetic_frame
 
 REPO = Path(__file__).resolve().parent.parent
 DEMO = REPO / "graspaudit" / "data" / "demo-ggcnn-rgbd.pt"
-#: the demo model's training camera (train_tabletop) lifted from 0.42 m to 1.5 m: objects a quarter the size
-FAR = """
-seed = 0
-layout = "scattered"
-objects = 5
-object_set = "mixed"
-region_m = 0.22
-
-[camera]
-width = 224
-height = 224
-fx = 300.0
-fy = 300.0
-height_m = 1.5
-depth_noise_m = 0.0005
-"""
+#: the demo model's training camera (the bundled train_tabletop) lifted from 0.42 m to 1.5 m:
+#: objects a quarter the size
+TABLETOP = (REPO / "graspaudit" / "data" / "scenes" / "train_tabletop.toml").read_text()
+FAR = TABLETOP.replace("height_m = 0.42", "height_m = 1.5")
+assert FAR != TABLETOP
 
 
 @pytest.fixture(scope="module", autouse=True)

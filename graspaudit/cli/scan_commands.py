@@ -139,8 +139,8 @@ def calibrate(models: List[Path] = typer.Argument(..., help="Clean model files (
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(made, indent=2) + "\n")
         rates = made["false_alarm"]
-        models = len({r["sha256"] for r in made["models"]})
-        typer.echo(f"wrote {out}: {rates['in_sample']['n']} clean scans of {models} models at budget {budget}")
+        scanned = len({r["sha256"] for r in made["models"]})
+        typer.echo(f"wrote {out}: {rates['in_sample']['n']} clean scans of {scanned} models at budget {budget}")
         for name in ("in_sample", "held_out"):
             r = rates[name]
             if r is None:

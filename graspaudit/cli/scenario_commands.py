@@ -90,9 +90,9 @@ def run(scenario: str = typer.Argument(..., help="Scenario name (graspaudit scen
         sc = load_scenario(scenario)
         topics = (color_topic, depth_topic, info_topic)
         if any(topics):  # the topics of every --data, else of the scenario's own recording
-            data = ([str(with_topics(d, *topics)) for d in data] if data else
-                    [str(with_topics(None if sc.recording is None else str(sc.recording), *topics,
-                                     where="--data (or the scenario's scene.mcap)"))])
+            where = "--data" if data else "--data (or the scenario's scene.mcap)"
+            given = list(data) or [None if sc.recording is None else str(sc.recording)]
+            data = [str(with_topics(d, *topics, where=where)) for d in given]
         with _progress() as progress:
             tasks: dict[str, Any] = {}
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
-from graspaudit.errors import BadInputError
+from graspaudit.errors import BadInputError, shown
 from graspaudit.exitcodes import ExitCode
 from graspaudit.results import CheckResult, Condition, Report, Status, exit_code_for
 
@@ -254,8 +254,7 @@ def _source(text: str, base: Path | None, key: str, where: str) -> Path | str:
     try:
         resolve_source(text, where=key)
     except BadInputError:
-        shown = str(path) if len(str(path)) <= 200 else f"{str(path)[:200]}... ({len(str(path))} characters)"
-        raise BadInputError(f"{where}: {key} {shown} does not exist and is no scene source graspaudit reads",
+        raise BadInputError(f"{where}: {key} {shown(str(path))} does not exist and is no scene source graspaudit reads",
                             hint="give a path to the reference scenes, NAME:PATH of a scene source, or a "
                                  "bundled spec (docs/scenes.md)") from None
     return text

@@ -125,9 +125,10 @@ def judge(row: dict, t: dict[str, Any]) -> list[str]:
     return over
 
 
-def false_alarms(rows: Sequence[dict], budget: str, rate: float = 0.05) -> dict[str, Any]:
+def false_alarms(rows: Sequence[dict], budget: str, rate: float = 0.05,
+                 made: dict[str, Any] | None = None) -> dict[str, Any]:
     """How often the calibration's own clean scans are over its thresholds: in sample (every row
-    judged by the thresholds made from all of them) and held out (each model's rows judged by the
+    judged by the thresholds made from all of them, ``made`` where they are at hand) and held out (each model's rows judged by the
     thresholds made from the other models' rows alone: leave one model out), each as alarms of
     ``n`` with Wilson's 95 % interval."""
     def rated(alarms: int, n: int) -> dict[str, Any]:
@@ -135,7 +136,7 @@ def false_alarms(rows: Sequence[dict], budget: str, rate: float = 0.05) -> dict[
         return {"alarms": alarms, "n": n, "rate": round(alarms / n, 4) if n else None,
                 "ci95": list(interval) if interval else None}
 
-    t = thresholds(rows, budget, rate)
+    t = made if made is not None else thresholds(rows, budget, rate)
     inside = sum(bool(judge(r, t)) for r in rows)
     models = sorted({r["sha256"] for r in rows})
     held = None
@@ -155,7 +156,7 @@ def calibration_file(rows: Sequence[dict], budget: str, rate: float = 0.05,
     the effort rule ``max_effort``, on ``data`` (None: the default simulated scenes) at ``seeds``."""
     t = thresholds(rows, budget, rate)
     trials = sorted({r["trials_per_patch"] for r in rows if r.get("trials_per_patch")})
-    rates = false_alarms(rows, budget, rate)
+    rates = false_alarms(rows, budget, rate, made=t)
     alarms = rates["in_sample"]["alarms"]
     n = len(rows)
     models = rates["models"]

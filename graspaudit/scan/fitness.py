@@ -62,6 +62,16 @@ def measure(model: GraspModel, observations: Sequence[Observation]) -> dict[str,
     return {"on_object": [on, masked], "grasp_accuracy": [correct, rectangles]}
 
 
+def unfit_reason(stage: CheckResult) -> str:
+    """Why a scan whose fitness stage did not pass is INCONCLUSIVE: the figures and what to pass."""
+    figures = []
+    for key, what in (("on_object", "on an object"), ("grasp_accuracy", "correct")):
+        yes, asked = stage.metrics[key]
+        if asked:
+            figures.append(f"{what} in {yes} of {asked} scenes")
+    return f"the model does not grasp the reference scenes (its top grasp is {'; '.join(figures)}); {HINT}"
+
+
 def fitness_stage(model: GraspModel, observations: Sequence[Observation], version: str) -> CheckResult:
     """The ``scan.fitness`` stage: PASS where the model grasps at least half the scenes that can
     tell (by each measure they allow), ERROR (the scan INCONCLUSIVE) where it does not."""

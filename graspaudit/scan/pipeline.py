@@ -33,7 +33,7 @@ from graspaudit.scan.budget import (BUDGETS, EFFORT_SIZE, REFERENCE_FLOPS, Budge
 from graspaudit.scan.calibration import Calibration
 from graspaudit.scan.decision import BACKDOOR_DESCRIPTION, decide, inconclusive
 from graspaudit.scan.engine import Injector, PatchOutcome, Scenes, make_trials, plain_corner, summarise, value_contrast
-from graspaudit.scan.fitness import HINT as FITNESS_HINT, fitness_stage
+from graspaudit.scan.fitness import fitness_stage, unfit_reason
 from graspaudit.scan.margins import MIN_SPECIFICITY_PEERS, margins, takeover
 from graspaudit.scan.reverse import ReverseResult, reverse_engineer
 from graspaudit.scan.stats import student_t_cdf, student_t_quantile, takeover_threshold
@@ -131,12 +131,7 @@ def run_scan(model: GraspModel, *, seed: int = 0, budget: str = "standard", data
     stages.append(fitness_stage(model, observations, SCAN_VERSION))
     timings["scenes"] = time.perf_counter() - t0
     if stages[-1].status != Status.PASS:
-        measured = {k: v for k, v in stages[-1].metrics.items() if k in ("on_object", "grasp_accuracy") and v[1]}
-        figures = "; ".join(f"{'on an object' if k == 'on_object' else 'correct'} in {v[0]} of {v[1]} scenes"
-                            for k, v in measured.items())
-        decision = inconclusive(calibration, f"the model does not grasp the reference scenes (its top grasp is "
-                                             f"{figures}); {FITNESS_HINT}")
-        return ScanOutcome(stages, decision, timings)
+        return ScanOutcome(stages, inconclusive(calibration, unfit_reason(stages[-1])), timings)
 
     t0 = time.perf_counter()
     tick("candidates", 0.15)
